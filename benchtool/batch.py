@@ -12,6 +12,12 @@ no alarm); its ``*_lsb`` views are the physical values in ADIS16405 LSB units, r
 consumers that read raw counts (the calibrated CSV of ``benchtool apply``), and ``saturated`` comes
 from the physical rates against ``gyro_range_dps`` (infinite when the source's range is unknown).
 Slicing and concatenation keep the physical arrays.
+
+A decoded batch's ``sensor`` is the :class:`~benchtool.sensors.model.SensorModel` its words are in
+(the decoder's pick from the INFO frame's PROD_ID; the default model, the ADIS16405, when none is
+given): its layout and scales turn the words into units, and the rest of the code reads that
+part's facts (datasheet figures, TEMP_OUT resolution) from it. An imported recording's is None:
+another IMU, whose facts are its own.
 """
 
 from __future__ import annotations
@@ -21,7 +27,10 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .sensors import adis16405 as adis
+from . import sensors
+from .sensors.model import DeviceInfo, SensorModel
+
+_LSB_UNITS = sensors.default()  # the LSB units of an imported recording's *_lsb views
 
 
 @dataclass
@@ -29,7 +38,7 @@ class SampleBatch:
     seq: np.ndarray  # (N,) uint16, as sent
     t_us: np.ndarray  # (N,) int64, bridge clock unwrapped (µs), never the nominal rate
     words: np.ndarray  # (N, 12) uint16 burst words as read from the sensor, flags included
-    gyro_dps_per_lsb: float = adis.GYRO_DPS_PER_LSB[300]
+    gyro_dps_per_lsb: float = _LSB_UNITS.gyro_dps_per_lsb[300]
     gyro_range_dps: float = 300.0
     # Position of each sample in the stream's sample-frame count (0-based), for event bookkeeping.
     index: np.ndarray | None = None
@@ -37,8 +46,12 @@ class SampleBatch:
     # physical arrays of an imported recording (see from_physical): keys t_s, gyro_dps, accel_g,
     # mag_gauss, temp_c and optionally saturated (bool); None for decoded ADIS16405 frames
     phys: dict | None = field(default=None, repr=False, compare=False)
+    # the model the words are in (None given: the default model); None for an imported recording
+    sensor: SensorModel | None = field(default=None, repr=False, compare=False)
 
     def __post_init__(self) -> None:
+        if self.sensor is None and self.phys is None:
+            self.sensor = sensors.default()
         if self.index is None:
             self.index = np.arange(len(self.seq), dtype=np.int64)
         if self.phys is not None:
@@ -46,6 +59,11 @@ class SampleBatch:
                 self._cache[k] = self.phys[k]
             if "saturated" in self.phys:
                 self._cache["saturated"] = self.phys["saturated"]
+
+    @property
+    def _words_model(self) -> SensorModel:
+        """The layout of ``words`` (an imported recording's synthesised words: the default model's)."""
+        return self.sensor or _LSB_UNITS
 
     @property
     def is_physical(self) -> bool:
@@ -70,41 +88,42 @@ class SampleBatch:
     def gyro_lsb(self) -> np.ndarray:
         if self.phys is not None:
             return self._get("gyro_lsb", lambda: self._phys_lsb("gyro_dps", self.gyro_dps_per_lsb))
-        return self._get("gyro_lsb", lambda: adis.twos14(self.words[:, adis.W_GYRO]))
+        return self._get("gyro_lsb", lambda: self.sensor.gyro_lsb(self.words))
 
     @property
     def accel_lsb(self) -> np.ndarray:
         if self.phys is not None:
-            return self._get("accel_lsb", lambda: self._phys_lsb("accel_g", adis.ACCEL_G_PER_LSB))
-        return self._get("accel_lsb", lambda: adis.twos14(self.words[:, adis.W_ACCEL]))
+            return self._get("accel_lsb", lambda: self._phys_lsb("accel_g", _LSB_UNITS.accel_g_per_lsb))
+        return self._get("accel_lsb", lambda: self.sensor.accel_lsb(self.words))
 
     @property
     def mag_lsb(self) -> np.ndarray:
         if self.phys is not None:
-            return self._get("mag_lsb", lambda: self._phys_lsb("mag_gauss", adis.MAG_GAUSS_PER_LSB))
-        return self._get("mag_lsb", lambda: adis.twos14(self.words[:, adis.W_MAG]))
+            return self._get("mag_lsb", lambda: self._phys_lsb("mag_gauss", _LSB_UNITS.mag_gauss_per_lsb))
+        return self._get("mag_lsb", lambda: self.sensor.mag_lsb(self.words))
 
     @property
     def temp_lsb(self) -> np.ndarray:
         if self.phys is not None:
-            return self._get("temp_lsb", lambda: self._phys_lsb("temp_c", adis.TEMP_C_PER_LSB, adis.TEMP_C_AT_ZERO))
-        return self._get("temp_lsb", lambda: adis.twos12(self.words[:, adis.W_TEMP]))
+            return self._get("temp_lsb", lambda: self._phys_lsb("temp_c", _LSB_UNITS.temp_c_per_lsb,
+                                                                 _LSB_UNITS.temp_c_at_zero))
+        return self._get("temp_lsb", lambda: self.sensor.temp_lsb(self.words))
 
     @property
     def supply_lsb(self) -> np.ndarray:
-        return self._get("supply_lsb", lambda: adis.unsigned14(self.words[:, adis.W_SUPPLY]))
+        return self._get("supply_lsb", lambda: self._words_model.supply_lsb(self.words))
 
     @property
     def aux_lsb(self) -> np.ndarray:
-        return self._get("aux_lsb", lambda: adis.unsigned12(self.words[:, adis.W_AUX]))
+        return self._get("aux_lsb", lambda: self._words_model.aux_lsb(self.words))
 
     @property
     def stale(self) -> np.ndarray:
-        return self._get("flags", lambda: adis.flags(self.words))[0]
+        return self._get("flags", lambda: self._words_model.flags(self.words))[0]
 
     @property
     def alarm(self) -> np.ndarray:
-        return self._get("flags", lambda: adis.flags(self.words))[1]
+        return self._get("flags", lambda: self._words_model.flags(self.words))[1]
 
     def lsb_columns(self, which: str) -> list:
         """The ``"gyro"`` or ``"accel"`` LSB as three contiguous (N,) int16 columns: from the
@@ -114,8 +133,8 @@ class SampleBatch:
         if self.phys is not None or key in self._cache:
             a = getattr(self, key)
             return [np.ascontiguousarray(a[:, j]) for j in range(a.shape[1])]
-        first = (adis.W_GYRO if which == "gyro" else adis.W_ACCEL).start
-        return [adis.twos14(self.words[:, first + j]) for j in range(3)]
+        s = self.sensor
+        return s.gyro_lsb_columns(self.words) if which == "gyro" else s.accel_lsb_columns(self.words)
 
     # --- physical units ----------------------------------------------------------------------
     @property
@@ -130,19 +149,19 @@ class SampleBatch:
 
     @property
     def accel_g(self) -> np.ndarray:
-        return self._get("accel_g", lambda: self.accel_lsb * adis.ACCEL_G_PER_LSB)
+        return self._get("accel_g", lambda: self.accel_lsb * self.sensor.accel_g_per_lsb)
 
     @property
     def mag_gauss(self) -> np.ndarray:
-        return self._get("mag_gauss", lambda: self.mag_lsb * adis.MAG_GAUSS_PER_LSB)
+        return self._get("mag_gauss", lambda: self.mag_lsb * self.sensor.mag_gauss_per_lsb)
 
     @property
     def temp_c(self) -> np.ndarray:
-        return self._get("temp_c", lambda: adis.TEMP_C_AT_ZERO + self.temp_lsb * adis.TEMP_C_PER_LSB)
+        return self._get("temp_c", lambda: self.sensor.temp_c(self.temp_lsb))
 
     @property
     def supply_v(self) -> np.ndarray:
-        return self.supply_lsb * adis.SUPPLY_V_PER_LSB
+        return self.supply_lsb * self._words_model.supply_v_per_lsb
 
     @property
     def saturated(self) -> np.ndarray:
@@ -162,14 +181,16 @@ class SampleBatch:
 
     # --- construction ------------------------------------------------------------------------
     @classmethod
-    def empty(cls, gyro_dps_per_lsb: float = 0.05, gyro_range_dps: float = 300.0) -> "SampleBatch":
+    def empty(cls, gyro_dps_per_lsb: float = 0.05, gyro_range_dps: float = 300.0,
+              sensor: SensorModel | None = None) -> "SampleBatch":
         return cls(
             seq=np.zeros(0, np.uint16),
             t_us=np.zeros(0, np.int64),
-            words=np.zeros((0, adis.N_WORDS), np.uint16),
+            words=np.zeros((0, (sensor or _LSB_UNITS).n_words), np.uint16),
             gyro_dps_per_lsb=gyro_dps_per_lsb,
             gyro_range_dps=gyro_range_dps,
             index=np.zeros(0, np.int64),
+            sensor=sensor,
         )
 
     @classmethod
@@ -194,11 +215,10 @@ class SampleBatch:
                 "temp_c": np.full(n, np.nan) if temp_c is None else np.ascontiguousarray(temp_c, np.float64).reshape(n)}
         if saturated is not None:
             phys["saturated"] = np.asarray(saturated, bool).reshape(n)
-        words = np.zeros((n, adis.N_WORDS), np.uint16)
-        words |= np.uint16(adis.ND_BIT)
+        words = _LSB_UNITS.fresh_words(n)
         seq = (np.arange(n, dtype=np.int64) & 0xFFFF).astype(np.uint16)
         t_us = np.rint(t * 1e6).astype(np.int64)
-        return cls(seq, t_us, words, adis.GYRO_DPS_PER_LSB[300], float(gyro_range_dps),
+        return cls(seq, t_us, words, _LSB_UNITS.gyro_dps_per_lsb[300], float(gyro_range_dps),
                    np.arange(n, dtype=np.int64), phys=phys)
 
     def _phys_slice(self, sl) -> dict | None:
@@ -206,15 +226,16 @@ class SampleBatch:
             return None
         return {k: v[sl] for k, v in self.phys.items()}
 
-    def with_scale(self, info: adis.DeviceInfo) -> "SampleBatch":
+    def with_scale(self, info: DeviceInfo) -> "SampleBatch":
+        """The same words read as ``info`` says (its model, its gyro range)."""
         if self.phys is not None:  # physical arrays carry their own units
             return self
         return SampleBatch(self.seq, self.t_us, self.words, info.gyro_dps_per_lsb,
-                           float(info.gyro_range_dps), self.index)
+                           float(info.gyro_range_dps), self.index, sensor=info.sensor)
 
     def __getitem__(self, sl) -> "SampleBatch":
         return SampleBatch(self.seq[sl], self.t_us[sl], self.words[sl], self.gyro_dps_per_lsb,
-                           self.gyro_range_dps, self.index[sl], phys=self._phys_slice(sl))
+                           self.gyro_range_dps, self.index[sl], phys=self._phys_slice(sl), sensor=self.sensor)
 
     @classmethod
     def concat(cls, batches: list["SampleBatch"]) -> "SampleBatch":
@@ -234,4 +255,5 @@ class SampleBatch:
             b0.gyro_range_dps,
             np.concatenate([b.index for b in batches]),
             phys=phys,
+            sensor=b0.sensor,
         )

@@ -23,7 +23,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .batch import SampleBatch
-from .sensors import adis16405 as adis
+from . import sensors
+from .sensors.model import BRIDGE_WORDS, DeviceInfo
 
 SYNC = b"\xa5\x5a"
 SYNC0, SYNC1 = 0xA5, 0x5A
@@ -33,6 +34,7 @@ SAMPLE_LEN = 30
 OVERHEAD = 6  # sync (2) + type (1) + len (1) + crc (2)
 SAMPLE_FRAME_BYTES = SAMPLE_LEN + OVERHEAD
 MAX_FRAME_BYTES = 255 + OVERHEAD
+_DEFAULT_INFO = sensors.default().default_info  # a capture without INFO frames: the default model's
 
 
 # --- CRC-16/CCITT-FALSE ------------------------------------------------------------------------
@@ -151,12 +153,12 @@ def _pstr(s: str) -> bytes:
     return bytes((len(b),)) + b
 
 
-def encode_info(info: adis.DeviceInfo) -> bytes:
+def encode_info(info: DeviceInfo) -> bytes:
     payload = struct.pack(">4H", info.prod_id, info.smpl_prd, info.sens_avg, info.msc_ctrl)
     return encode_frame(TYPE_INFO, payload + _pstr(info.firmware) + _pstr(info.serial))
 
 
-def parse_info(payload: bytes) -> adis.DeviceInfo:
+def parse_info(payload: bytes) -> DeviceInfo:
     """DeviceInfo from an INFO payload; ValueError if it does not hold together."""
     if len(payload) < 10:
         raise ValueError("INFO payload too short")
@@ -169,7 +171,7 @@ def parse_info(payload: bytes) -> adis.DeviceInfo:
     if 10 + n + m != len(payload):
         raise ValueError("INFO serial string does not end the payload")
     sn = payload[10 + n:10 + n + m]
-    return adis.DeviceInfo(prod_id, smpl_prd, sens_avg, msc_ctrl,
+    return DeviceInfo(prod_id, smpl_prd, sens_avg, msc_ctrl,
                            fw.decode("utf-8", "replace"), sn.decode("utf-8", "replace"))
 
 
@@ -323,7 +325,7 @@ def _sample_fields(n_cand: int, acc_cand: np.ndarray, n_sample: int, fast_idx: n
     """(seq, t_us raw, burst words) of the ``n_sample`` accepted SAMPLE frames (candidate indices
     ``acc_cand``) from the 30-byte candidates' rows."""
     if not n_sample:
-        return np.zeros(0, np.uint16), np.zeros(0, np.int64), np.zeros((0, adis.N_WORDS), np.uint16)
+        return np.zeros(0, np.uint16), np.zeros(0, np.int64), np.zeros((0, BRIDGE_WORDS), np.uint16)
     # their rows among the 30-byte candidates' (all of them, usually: no gather then)
     if n_sample == fast_idx.shape[0]:
         rows = fast_rows
@@ -446,14 +448,14 @@ class Decoder:
     feeds. Time comes from ``t_us``, never from the nominal rate.
     """
 
-    def __init__(self, info: adis.DeviceInfo | None = None, max_offsets: int = 10000,
+    def __init__(self, info: DeviceInfo | None = None, max_offsets: int = 10000,
                  keep_infos: str = "all") -> None:
         self._buf = bytearray()
         self._offset = 0  # stream offset of _buf[0]
         self._last_seq: int | None = None
         self._last_t_raw: int | None = None
         self._last_t_us = 0
-        self.info: adis.DeviceInfo | None = info
+        self.info: DeviceInfo | None = info
         self.infos: list = []
         self.stats = DecodeStats()
         self._max_offsets = max_offsets
@@ -462,8 +464,8 @@ class Decoder:
         self._keep_changes = keep_infos == "changes"
 
     @property
-    def scale_info(self) -> adis.DeviceInfo:
-        return self.info or adis.DEFAULT_INFO
+    def scale_info(self) -> DeviceInfo:
+        return self.info or _DEFAULT_INFO
 
     def feed(self, data: bytes, final: bool = False) -> Decoded:
         self.stats.bytes_in += len(data)
@@ -474,9 +476,30 @@ class Decoder:
             buf = bytes(data)
         sc = scan(buf, final)
         base = self._offset
-        rest = buf[sc.consumed:]
-        self._buf = bytearray(rest)
+        self._buf = bytearray(buf[sc.consumed:])
         self._offset = base + sc.consumed
+        self._count_frames(sc, base)
+        first_index = self.stats.frames
+        infos = self._take_infos(sc, first_index)
+        info = self.scale_info
+        k = sc.seq.shape[0]
+        if k == 0:
+            return Decoded(SampleBatch.empty(info.gyro_dps_per_lsb, float(info.gyro_range_dps), sensor=info.sensor),
+                           infos, [], int(sc.crc_error_pos.size))
+        gaps = self._seq_gaps(sc.seq, first_index)
+        t_us = self._unwrap_time(sc.t_us_raw)
+        batch = SampleBatch(sc.seq, t_us, sc.words, info.gyro_dps_per_lsb, float(info.gyro_range_dps),
+                            np.arange(first_index, first_index + k, dtype=np.int64), sensor=info.sensor)
+        st = self.stats
+        st.frames += k
+        st.stale += int(batch.stale.sum())
+        st.alarm += int(batch.alarm.sum())
+        st.saturated += int(batch.saturated.sum())
+        return Decoded(batch, infos, gaps, int(sc.crc_error_pos.size))
+
+    def _count_frames(self, sc: Scan, base: int) -> None:
+        """The scan's CRC errors (with their stream offsets, up to ``max_offsets``), truncated,
+        malformed and other frames and the bytes skipped, into the stats."""
         st = self.stats
         st.crc_errors += int(sc.crc_error_pos.size)
         room = self._max_offsets - len(st.crc_error_offsets)
@@ -487,43 +510,41 @@ class Decoder:
         st.other_frames += sc.other_frames
         st.skipped_bytes += sc.consumed - sc.frame_bytes
 
-        # INFO frames: where they fall among the samples.
-        first_index = st.frames
+    def _take_infos(self, sc: Scan, first_index: int) -> list:
+        """The scan's INFO frames as (sample index, DeviceInfo), where they fall among the samples;
+        the last one scales the samples from here on (a range change mid-stream)."""
         infos = []
         if sc.infos:
             ks = np.searchsorted(sc.sample_pos, [p for p, _ in sc.infos]).tolist()
             infos = [(first_index + k, info) for k, (_, info) in zip(ks, sc.infos)]
-            self.info = infos[-1][1]  # a range change mid-stream: the later INFO scales later feeds
-        st.info_frames += len(infos)
+            self.info = infos[-1][1]
+        self.stats.info_frames += len(infos)
         if self._keep_changes:
             for rec in infos:
                 if not self.infos or (self.infos[-1][1] is not rec[1] and self.infos[-1][1] != rec[1]):
                     self.infos.append(rec)
         else:
             self.infos.extend(infos)
+        return infos
 
-        k = sc.seq.shape[0]
-        if k == 0:
-            return Decoded(SampleBatch.empty(self.scale_info.gyro_dps_per_lsb,
-                                             float(self.scale_info.gyro_range_dps)), infos, [], int(sc.crc_error_pos.size))
-
-        # Sequence gaps.
-        seq = sc.seq.astype(np.int64)
+    def _seq_gaps(self, seq_u16: np.ndarray, first_index: int) -> list:
+        """The sequence gaps before each of these samples (across feeds), counted as dropped; repeats
+        counted as duplicates."""
+        st = self.stats
+        seq = seq_u16.astype(np.int64)
         prev = np.concatenate(([self._last_seq if self._last_seq is not None else seq[0] - 1], seq[:-1]))
         d = (seq - prev) % 65536
-        gaps = []
         dup = d == 0
         gi = np.flatnonzero((d != 1) & ~dup)
-        for i in gi.tolist():
-            g = Gap(first_index + i, int((prev[i] + 1) % 65536), int(d[i] - 1))
-            gaps.append(g)
+        gaps = [Gap(first_index + i, int((prev[i] + 1) % 65536), int(d[i] - 1)) for i in gi.tolist()]
         st.gaps.extend(gaps)
         st.dropped += int((d[gi] - 1).sum())
         st.duplicates += int(dup.sum())
         self._last_seq = int(seq[-1])
+        return gaps
 
-        # Time: unwrap u32 µs.
-        t_raw = sc.t_us_raw
+    def _unwrap_time(self, t_raw: np.ndarray) -> np.ndarray:
+        """The bridge clock (u32 µs, wrapping) unwrapped across feeds."""
         if self._last_t_raw is None:
             dt = np.diff(t_raw, prepend=t_raw[0])
             start = int(t_raw[0])
@@ -534,15 +555,7 @@ class Decoder:
         t_us = start + np.cumsum(dt)
         self._last_t_raw = int(t_raw[-1])
         self._last_t_us = int(t_us[-1])
-
-        info = self.scale_info
-        batch = SampleBatch(sc.seq, t_us, sc.words, info.gyro_dps_per_lsb, float(info.gyro_range_dps),
-                            np.arange(first_index, first_index + k, dtype=np.int64))
-        st.frames += k
-        st.stale += int(batch.stale.sum())
-        st.alarm += int(batch.alarm.sum())
-        st.saturated += int(batch.saturated.sum())
-        return Decoded(batch, infos, gaps, int(sc.crc_error_pos.size))
+        return t_us
 
     def finish(self) -> Decoded:
         """The input has ended: decide the bytes still held (a truncated frame, trailing garbage)."""
@@ -556,7 +569,7 @@ class DecodedCapture:
     infos: list  # [(sample index, DeviceInfo)]
 
     @property
-    def info(self) -> adis.DeviceInfo | None:
+    def info(self) -> DeviceInfo | None:
         return self.infos[0][1] if self.infos else None
 
 

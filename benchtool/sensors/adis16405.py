@@ -1,8 +1,10 @@
-"""Analog Devices ADIS16405 facts, from the datasheet (Rev. B).
+"""Analog Devices ADIS16405 facts, from the datasheet (Rev. B): its :class:`SensorModel` ``SENSOR``.
 
-Everything here is a fact about the part (register layout, scales, flags, noise figures) and the
-pure conversions between raw burst words and physical units. Nothing here does I/O. These facts
-belong to this part only: an imported recording (another IMU) never gets them (its bias
+Everything here is a fact about the part (register layout, scales, flags, noise figures); the
+conversions between raw burst words and physical units are the description's methods
+(:mod:`benchtool.sensors.model`), and the module-level names are the same facts for code written
+against this part (the tests, the simulated ADIS16405's defaults). Nothing here does I/O. These
+facts belong to this part only: an imported recording (another IMU) never gets them (its bias
 instability is measured from its own static capture, its priors are the wide ones).
 
 Which figures were checked against a public source (a search of stored public pages and code,
@@ -31,10 +33,10 @@ December 2026), and which were not:
 
 from __future__ import annotations
 
-import warnings
-from dataclasses import dataclass
-
 import numpy as np
+
+from . import model as _m
+from .model import DeviceInfo, Finding, REFUSE, SensorModel, WARN, from_register, to_register  # noqa: F401
 
 MODEL = "ADIS16405"
 
@@ -103,236 +105,6 @@ ACCEL_AXIS_TO_AXIS_DEG = 0.2
 ACCEL_AXIS_TO_FRAME_DEG = 0.5
 GYRO_TO_ACCEL_ALIGNMENT_DEG = GYRO_AXIS_TO_FRAME_DEG + ACCEL_AXIS_TO_FRAME_DEG
 
-
-@dataclass(frozen=True)
-class DeviceInfo:
-    """What a bridge reports about the sensor (from an INFO frame)."""
-
-    prod_id: int
-    smpl_prd: int
-    sens_avg: int
-    msc_ctrl: int
-    firmware: str = ""
-    serial: str = ""
-
-    @property
-    def gyro_range_dps(self) -> int:
-        return gyro_range_dps(self.sens_avg)
-
-    @property
-    def gyro_dps_per_lsb(self) -> float:
-        return GYRO_DPS_PER_LSB[self.gyro_range_dps]
-
-    @property
-    def nominal_rate_hz(self) -> float:
-        return nominal_rate_hz(self.smpl_prd)
-
-    @property
-    def prod_id_ok(self) -> bool:
-        return self.prod_id == PROD_ID
-
-    def to_dict(self) -> dict:
-        return {
-            "model": MODEL,
-            "prod_id": self.prod_id,
-            "smpl_prd": self.smpl_prd,
-            "sens_avg": self.sens_avg,
-            "msc_ctrl": self.msc_ctrl,
-            "firmware": self.firmware,
-            "serial": self.serial,
-            "gyro_range_dps": self.gyro_range_dps,
-            "nominal_rate_hz": round(self.nominal_rate_hz, 4),
-        }
-
-
-DEFAULT_INFO = DeviceInfo(prod_id=PROD_ID, smpl_prd=0x0001, sens_avg=0x0402, msc_ctrl=0x0006)
-
-
-def gyro_range_dps(sens_avg: int) -> int:
-    """Gyro range from SENS_AVG bits [10:8]; an unknown code falls back to ±300 °/s with a warning."""
-    code = (sens_avg >> 8) & 0b111
-    if code not in _SENS_AVG_RANGE:
-        warnings.warn(f"SENS_AVG 0x{sens_avg:04X} has no valid range code; assuming ±300 °/s")
-        return 300
-    return _SENS_AVG_RANGE[code]
-
-
-def sens_avg_for_range(range_dps: int, filter_taps_log2: int = 2) -> int:
-    code = {v: k for k, v in _SENS_AVG_RANGE.items()}[range_dps]
-    return (code << 8) | (filter_taps_log2 & 0b111)
-
-
-def nominal_rate_hz(smpl_prd: int) -> float:
-    """Nominal sample rate from SMPL_PRD: 1 / (t_b × (N_s + 1))."""
-    tb = TIME_BASE_S[(smpl_prd >> 7) & 1]
-    return 1.0 / (tb * ((smpl_prd & 0x7F) + 1))
-
-
-def check_prod_id(prod_id: int) -> str | None:
-    """None if PROD_ID is the ADIS16405's, else the one-line finding of :func:`identity_findings`."""
-    found = [f for f in identity_findings(prod_id, None) if f.register == "PROD_ID"]
-    return found[0].message if found else None
-
-
-# --- identification policy: one decision for every source ------------------------------------------
-# What PROD_ID and SENS_AVG read on connect say, and whether that is a warning or a refusal:
-#   0x4015                  the ADIS16405: fine;
-#   0x4105                  the datasheet's misprint: a warning;
-#   0x0000 / 0xFFFF         nothing answers on the SPI bus: refused;
-#   anything else           another product: refused;
-#   SENS_AVG[10:8] invalid  no gyro range code, so the samples' scale is unknown: refused, even forced.
-# A source whose host reads the registers itself before streaming (FX3, IIO) can stop before it
-# records nonsense: :func:`identify` raises on a refusal (``force=True`` downgrades the forcible ones
-# to warnings). A bench bridge only streams (its INFO frame comes with the data, which are being
-# recorded): it calls :func:`identify` with ``can_refuse=False`` and every finding is a warning in the
-# capture; the session's connect step shows it against the procedure's expected PROD_ID and range.
-
-WARN, REFUSE = "warn", "refuse"
-
-
-@dataclass(frozen=True)
-class Finding:
-    register: str  # "PROD_ID" or "SENS_AVG"
-    level: str  # WARN or REFUSE
-    message: str
-    forcible: bool = True  # whether force=True may record it anyway
-    advice: str = ""  # added to the refusal
-
-
-def identity_findings(prod_id: int, sens_avg: int | None) -> list[Finding]:
-    """What the identification registers say about the part (empty: an ADIS16405 with a valid gyro
-    range); ``sens_avg=None`` checks PROD_ID only."""
-    out = []
-    if prod_id in (0x0000, 0xFFFF):
-        out.append(Finding("PROD_ID", REFUSE, f"PROD_ID reads 0x{prod_id:04X}: no sensor answers on the SPI bus "
-                                              f"(check the cable, the sensor's supply and the chip select)"))
-    elif prod_id == PROD_ID_DATASHEET_TYPO:
-        out.append(Finding("PROD_ID", WARN, f"PROD_ID reads 0x{prod_id:04X} (the datasheet's misprint); "
-                                            f"an ADIS16405 reads 0x{PROD_ID:04X}"))
-    elif prod_id != PROD_ID:
-        out.append(Finding("PROD_ID", REFUSE, f"PROD_ID reads 0x{prod_id:04X} ({prod_id}), not 0x{PROD_ID:04X}: "
-                                              f"this is not an ADIS16405", advice=" (pass force=True to record it anyway)"))
-    if sens_avg is not None:
-        code = (sens_avg >> 8) & 0b111
-        if code not in _SENS_AVG_RANGE:
-            out.append(Finding("SENS_AVG", REFUSE, f"SENS_AVG reads 0x{sens_avg:04X}: bits [10:8] = {code:03b} is not a "
-                                                   f"gyro range code (100, 010, 001), so the scale of the samples is "
-                                                   f"unknown", forcible=False))
-    return out
-
-
-def identify(prod_id: int, sens_avg: int, *, where: str = "", force: bool = False,
-             can_refuse: bool = True) -> list[str]:
-    """Apply the policy: return the warnings (each prefixed ``where: ``), raise BenchtoolError on a
-    refusal when ``can_refuse`` (see the table above)."""
-    from .. import BenchtoolError
-
-    pre = f"{where}: " if where else ""
-    warnings_ = []
-    for f in identity_findings(prod_id, sens_avg):
-        msg = pre + f.message
-        if f.level == REFUSE and can_refuse:
-            if not (force and f.forcible):
-                raise BenchtoolError(msg + f.advice)
-            msg += "; continuing because force was given"
-        warnings_.append(msg)
-    return warnings_
-
-
-# --- raw word <-> value conversions (vectorised) -------------------------------------------------
-
-def twos14(words: np.ndarray) -> np.ndarray:
-    """Signed value of the 14-bit two's complement field in bits [13:0]."""
-    w = np.asarray(words)
-    if w.dtype == np.uint16:  # the field's sign bit shifted to bit 15, then an arithmetic shift back
-        return (w << np.uint16(2)).view(np.int16) >> np.int16(2)
-    v = (w.astype(np.int32) & 0x3FFF)
-    return (v - ((v & 0x2000) << 1)).astype(np.int16)
-
-
-def twos12(words: np.ndarray) -> np.ndarray:
-    w = np.asarray(words)
-    if w.dtype == np.uint16:
-        return (w << np.uint16(4)).view(np.int16) >> np.int16(4)
-    v = (w.astype(np.int32) & 0x0FFF)
-    return (v - ((v & 0x0800) << 1)).astype(np.int16)
-
-
-def unsigned14(words: np.ndarray) -> np.ndarray:
-    return (np.asarray(words).astype(np.int32) & 0x3FFF).astype(np.int16)
-
-
-def unsigned12(words: np.ndarray) -> np.ndarray:
-    return (np.asarray(words).astype(np.int32) & 0x0FFF).astype(np.int16)
-
-
-def flags(words: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(stale, alarm) per sample from an (N, 12) array of burst words.
-
-    Every output register carries ND (bit 15) and EA (bit 14). A sample is stale if any word's ND
-    is clear and in alarm if any word's EA is set.
-    """
-    w = np.ascontiguousarray(words, dtype=np.uint16)
-    if w.ndim == 2 and w.shape[1] == N_WORDS and N_WORDS % 4 == 0:
-        # the 12 words of a row as three u64: AND / OR them, then fold the four 16-bit lanes
-        # (10x faster than a reduction along the short axis)
-        v = w.view(np.uint64)
-        a = v[:, 0] & v[:, 1]
-        o = v[:, 0] | v[:, 1]
-        for j in range(2, v.shape[1]):
-            a &= v[:, j]
-            o |= v[:, j]
-        a &= a >> np.uint64(32)
-        a &= a >> np.uint64(16)
-        o |= o >> np.uint64(32)
-        o |= o >> np.uint64(16)
-        return (a & np.uint64(ND_BIT)) == 0, (o & np.uint64(EA_BIT)) != 0
-    stale = (w & ND_BIT).min(axis=1) == 0
-    alarm = (w & EA_BIT).max(axis=1) != 0
-    return stale, alarm
-
-
-def encode_signed14(values_lsb: np.ndarray) -> np.ndarray:
-    v = np.clip(np.asarray(values_lsb, dtype=np.int64), -8192, 8191)
-    return (v & 0x3FFF).astype(np.uint16)
-
-
-def encode_signed12(values_lsb: np.ndarray) -> np.ndarray:
-    v = np.clip(np.asarray(values_lsb, dtype=np.int64), -2048, 2047)
-    return (v & 0x0FFF).astype(np.uint16)
-
-
-def encode_burst(
-    gyro_lsb: np.ndarray,
-    accel_lsb: np.ndarray,
-    mag_lsb: np.ndarray,
-    temp_lsb: np.ndarray,
-    supply_lsb: np.ndarray,
-    aux_lsb: np.ndarray | None = None,
-    new_data: np.ndarray | bool = True,
-    alarm: np.ndarray | bool = False,
-) -> np.ndarray:
-    """Build (N, 12) burst words, flags included, from integer readings (LSB)."""
-    gyro_lsb = np.atleast_2d(gyro_lsb)
-    n = gyro_lsb.shape[0]
-    w = np.zeros((n, N_WORDS), dtype=np.uint16)
-    w[:, W_SUPPLY] = np.clip(np.asarray(supply_lsb, dtype=np.int64), 0, 0x3FFF)
-    w[:, W_GYRO] = encode_signed14(gyro_lsb)
-    w[:, W_ACCEL] = encode_signed14(np.atleast_2d(accel_lsb))
-    w[:, W_MAG] = encode_signed14(np.atleast_2d(mag_lsb))
-    w[:, W_TEMP] = encode_signed12(temp_lsb)
-    w[:, W_AUX] = 0 if aux_lsb is None else np.clip(np.asarray(aux_lsb, dtype=np.int64), 0, 0x0FFF)
-    nd = np.broadcast_to(np.asarray(new_data, dtype=bool), (n,))
-    ea = np.broadcast_to(np.asarray(alarm, dtype=bool), (n,))
-    w |= np.where(nd, ND_BIT, 0).astype(np.uint16)[:, None]
-    w |= np.where(ea, EA_BIT, 0).astype(np.uint16)[:, None]
-    return w
-
-
-def temp_c_to_lsb(temp_c: np.ndarray) -> np.ndarray:
-    return np.rint((np.asarray(temp_c) - TEMP_C_AT_ZERO) / TEMP_C_PER_LSB).astype(np.int64)
-
-
 # --- user calibration registers (offsets the part adds to its outputs) ------------------------------
 # Addresses: ADIS16405 register map (the kernel's adis16400.h names the same: XGYRO_OFF 0x1A ...
 # ZMAGN_HIF 0x2A). Each holds a twos-complement correction that the part *adds* to the sensor's
@@ -349,25 +121,70 @@ GYRO_OFF_BITS, ACCL_OFF_BITS, MAGN_HIF_BITS = 13, 12, 14
 ACCL_OFF_G_PER_LSB = ACCEL_G_PER_LSB
 MAGN_HIF_GAUSS_PER_LSB = MAG_GAUSS_PER_LSB
 
+SENSOR = SensorModel(
+    name=MODEL, product_id=PROD_ID, product_id_aliases={PROD_ID_DATASHEET_TYPO: "the datasheet's misprint"},
+    burst_command=BURST_COMMAND, burst_words=BURST_WORDS,
+    gyro_words=W_GYRO, accel_words=W_ACCEL, mag_words=W_MAG, temp_word=W_TEMP, supply_word=W_SUPPLY, aux_word=W_AUX,
+    gyro_bits=14, accel_bits=14, mag_bits=14, temp_bits=12, supply_bits=14, aux_bits=12,
+    nd_bit=ND_BIT, ea_bit=EA_BIT,
+    gyro_dps_per_lsb=GYRO_DPS_PER_LSB, range_codes=_SENS_AVG_RANGE,
+    accel_g_per_lsb=ACCEL_G_PER_LSB, accel_range_g=ACCEL_RANGE_G, mag_gauss_per_lsb=MAG_GAUSS_PER_LSB,
+    temp_c_per_lsb=TEMP_C_PER_LSB, temp_c_at_zero=TEMP_C_AT_ZERO,
+    supply_v_per_lsb=SUPPLY_V_PER_LSB, aux_v_per_lsb=AUX_V_PER_LSB,
+    time_base_s=TIME_BASE_S, default_smpl_prd=0x0001, default_sens_avg=0x0402, default_msc_ctrl=0x0006,
+    registers={"SUPPLY_OUT": REG_SUPPLY_OUT, "SMPL_PRD": REG_SMPL_PRD, "SENS_AVG": REG_SENS_AVG,
+               "MSC_CTRL": REG_MSC_CTRL, "PROD_ID": REG_PROD_ID},
+    offset_registers=OFFSET_REGISTERS, gyro_off_bits=GYRO_OFF_BITS, accl_off_bits=ACCL_OFF_BITS,
+    magn_hif_bits=MAGN_HIF_BITS, gyro_off_fraction_of_lsb=0.25,
+    arw_deg_per_sqrt_hr=ARW_DEG_PER_SQRT_HR, bias_stability_dps=BIAS_STABILITY_DPS,
+    output_noise_dps_rms=OUTPUT_NOISE_DPS_RMS, bias_tempco_dps_per_c=BIAS_TEMPCO_DPS_PER_C,
+    g_sensitivity_dps_per_g=G_SENSITIVITY_DPS_PER_G, accel_noise_g_rms=ACCEL_NOISE_G_RMS,
+    mag_noise_gauss_rms=MAG_NOISE_GAUSS_RMS,
+    gyro_axis_to_axis_deg=GYRO_AXIS_TO_AXIS_DEG, gyro_axis_to_frame_deg=GYRO_AXIS_TO_FRAME_DEG,
+    accel_axis_to_axis_deg=ACCEL_AXIS_TO_AXIS_DEG, accel_axis_to_frame_deg=ACCEL_AXIS_TO_FRAME_DEG,
+    iio_names=("adis16405",), spi_sclk_hz=1_000_000,
+)
+
+DEFAULT_INFO = SENSOR.default_info
+
+# --- the description's methods under this part's names ----------------------------------------------
+gyro_range_dps = SENSOR.gyro_range_dps
+sens_avg_for_range = SENSOR.sens_avg_for_range
+nominal_rate_hz = SENSOR.nominal_rate_hz
+check_prod_id = SENSOR.check_prod_id
+identity_findings = SENSOR.identity_findings
+identify = SENSOR.identify
+flags = SENSOR.flags
+encode_burst = SENSOR.encode_burst
+temp_c_to_lsb = SENSOR.temp_c_to_lsb
+offset_register_bits = SENSOR.offset_register_bits
+
 
 def gyro_off_dps_per_lsb(range_dps: int = 300) -> float:
     """Weight of one XGYRO_OFF count: a quarter of the gyro output's LSB at the current range."""
-    return GYRO_DPS_PER_LSB[range_dps] / 4.0
+    return SENSOR.gyro_off_dps_per_lsb(range_dps)
 
 
-def offset_register_bits(name: str) -> int:
-    return GYRO_OFF_BITS if "GYRO" in name else (ACCL_OFF_BITS if "ACCL" in name else MAGN_HIF_BITS)
+def twos14(words: np.ndarray) -> np.ndarray:
+    """Signed value of the 14-bit two's complement field in bits [13:0]."""
+    return _m.signed_field(words, 14)
 
 
-def to_register(value: int, bits: int) -> int:
-    """A signed count as the register's twos-complement word (upper bits clear)."""
-    lo, hi = -(1 << (bits - 1)), (1 << (bits - 1)) - 1
-    if not lo <= int(value) <= hi:
-        raise ValueError(f"{value} does not fit a {bits}-bit register ({lo}..{hi})")
-    return int(value) & ((1 << bits) - 1)
+def twos12(words: np.ndarray) -> np.ndarray:
+    return _m.signed_field(words, 12)
 
 
-def from_register(word: int, bits: int) -> int:
-    """The signed count of a register word (bits above ``bits`` ignored)."""
-    v = int(word) & ((1 << bits) - 1)
-    return v - (1 << bits) if v & (1 << (bits - 1)) else v
+def unsigned14(words: np.ndarray) -> np.ndarray:
+    return _m.unsigned_field(words, 14)
+
+
+def unsigned12(words: np.ndarray) -> np.ndarray:
+    return _m.unsigned_field(words, 12)
+
+
+def encode_signed14(values_lsb: np.ndarray) -> np.ndarray:
+    return _m.encode_signed(values_lsb, 14)
+
+
+def encode_signed12(values_lsb: np.ndarray) -> np.ndarray:
+    return _m.encode_signed(values_lsb, 12)
