@@ -21,7 +21,8 @@ from .batch import SampleBatch
 from .capture import Capture, open_capture, steps_from_events
 from .fit import paper, threed
 from .fit.common import AXES, FitData, FitResult
-from .sensors import adis16405 as adis
+from . import sensors
+from .sensors.model import DeviceInfo
 
 METHODS = {"3d": threed, "paper": paper}  # modules with fit(data, min_tracks=...)
 
@@ -54,10 +55,9 @@ def prior_for(batch, prior: str = "auto") -> dict:
     else the alignment prior."""
     if prior == "auto":
         prior = "wide" if getattr(batch, "is_physical", False) else "alignment"
-    if prior == "alignment":
-        return {"prior_scale_sigma": threed.PRIOR_SCALE_SIGMA, "prior_cross_sigma": threed.PRIOR_CROSS_SIGMA_ALIGNMENT}
-    if prior == "datasheet":
-        return {"prior_scale_sigma": threed.PRIOR_SCALE_SIGMA, "prior_cross_sigma": threed.PRIOR_CROSS_SIGMA_AXIS_TO_AXIS}
+    if prior in ("alignment", "datasheet"):  # the batch's sensor's figures (the ADIS16405's when it names none)
+        scale, cross = threed.sensor_priors(getattr(batch, "sensor", None))[prior]
+        return {"prior_scale_sigma": scale, "prior_cross_sigma": cross}
     if prior == "wide":
         return {"prior_scale_sigma": threed.PRIOR_WIDE_SCALE_SIGMA, "prior_cross_sigma": threed.PRIOR_WIDE_CROSS_SIGMA}
     if prior == "none":
@@ -150,8 +150,16 @@ def reference_sections(data: FitData) -> dict:
     return out
 
 
+def _model_name(analysis: Analysis, info: DeviceInfo | None) -> str:
+    """The profile's device model: the INFO frame's, else the fitted batch's sensor's, else the default."""
+    if info is not None:
+        return info.sensor.name
+    sensor = getattr(getattr(analysis, "data", None), "sensor", None)
+    return sensor.name if sensor is not None else sensors.DEFAULT_NAME
+
+
 def build_profile(analysis: Analysis, serial: str, capture_sha256: str,
-                  device_info: adis.DeviceInfo | None = None, capture_path: str | None = None,
+                  device_info: DeviceInfo | None = None, capture_path: str | None = None,
                   frames: int | None = None, model: str | None = None) -> dict:
     r = analysis.fit
     info = device_info
@@ -159,7 +167,7 @@ def build_profile(analysis: Analysis, serial: str, capture_sha256: str,
     prof = {
         "schema": "benchtool.profile/1",
         "tool_version": __version__,
-        "device": {"model": model or adis.MODEL, "serial": serial},
+        "device": {"model": model or _model_name(analysis, info), "serial": serial},
         "conditions": {"temperature_c": round(float(r.temperature_c), 3)},
         "gyro": {
             "bias_dps": L(r.bias_dps), "bias_sigma_dps": L(r.bias_sigma_dps),

@@ -300,7 +300,7 @@ def rest_intervals(batch: SampleBatch, sl: slice | None = None, *, noise: NoiseF
 
 # --- temperature ---------------------------------------------------------------------------------
 
-TEMP_LSB_C = 0.14  # the ADIS16405's TEMP_OUT resolution (12 bits)
+TEMP_LSB_C = 0.14  # TEMP_OUT resolution when the batch names no model (an imported recording); else its sensor's
 TEMP_WINDOW_S = 12.0  # regression window of the temperature's level and slope
 TEMP_RATE_HZ = 10.0  # the temperature is judged on block means at about this rate
 
@@ -436,6 +436,8 @@ def batch_temperature_state(batch: SampleBatch, target_temp_c: float = TARGET_TE
                             max_slope_c_per_s: float = 0.01, fs: float | None = None, **kw) -> TemperatureState:
     """:func:`temperature_state` of a batch, on block means of about 0.1 s (``q`` samples each)."""
     fs = fs or sample_rate_hz(batch)
+    if getattr(batch, "sensor", None) is not None:
+        kw.setdefault("lsb_c", batch.sensor.temp_c_per_lsb)
     n = len(batch)
     q = int(max(1, round(fs / TEMP_RATE_HZ))) if math.isfinite(fs) else 1
     nb = n // q

@@ -61,7 +61,7 @@ from .. import so3
 from . import reference as refcal
 from ..batch import SampleBatch
 from ..segment import Segments
-from ..sensors import adis16405 as adis
+from .. import sensors
 
 PARAM_NAMES = ("bias_x", "bias_y", "bias_z", "scale_x", "scale_y", "scale_z",
                "cross_xy", "cross_xz", "cross_yx", "cross_yz", "cross_zx", "cross_zy")
@@ -283,7 +283,7 @@ class FitData:
     temperature_c: float
     sample_rate_hz: float
     gyro_range_dps: float
-    bias_instability_dps: float = adis.BIAS_STABILITY_DPS
+    bias_instability_dps: float = sensors.default().bias_stability_dps
     notes: list = field(default_factory=list)
     calibration: dict = field(default_factory=dict)  # reference self-calibration (mag, accel bias)
     accel_sys_sigma_g: float = 0.0
@@ -292,6 +292,7 @@ class FitData:
     n_poses: int = 0  # distinct rest orientations
     # where bias_instability_dps comes from: the ADIS16405's datasheet, measured (imported recording), given
     bias_instability_source: str = ""
+    sensor: object = None  # the batch's SensorModel (None: an imported recording's other IMU)
 
     @property
     def used_tracks(self) -> list:
@@ -349,6 +350,7 @@ class FitData:
         fd = cls(static, [r for r in all_rests if r.name != "static"], tracks, noise, float(x.segments.temperature_c),
                  float(x.fs), float(batch.gyro_range_dps), float(bi), list(x.segments.notes) + bi_notes + refs.notes)
         fd.bias_instability_source = bi_source
+        fd.sensor = getattr(batch, "sensor", None)
         stage.check_rotations(fd, static.gyro_mean_dps, min_rotation_deg)
         fd.calibration = refs.report
         fd.accel_sys_sigma_g = refs.accel_sys_sigma_g

@@ -28,7 +28,7 @@ from .. import attitude as att
 from .. import so3
 from ..batch import SampleBatch
 from ..segment import Segments
-from ..sensors import adis16405 as adis
+from .. import sensors
 from . import reference as refcal
 from .common import (ACCEL_MISALIGN_SIGMA_G, ACCEL_SCALE_MIN_POSES, ACCEL_SYS_SIGMA_G, MIN_FIELD_GAUSS, FitData,
                      NoiseStats, RestData, StaticData, TrackData, _std, measured_bias_instability_dps, noise_density,
@@ -85,8 +85,8 @@ def static_statistics(x: SessionArrays) -> tuple[NoiseStats, StaticData]:
 def bias_instability(batch: SampleBatch, static_gyro_dps: np.ndarray, fs: float,
                      given_dps: float | None) -> tuple[float, str, list]:
     """(in-run bias instability °/s, where it comes from, notes): the value given as is, else for an
-    imported recording (another IMU) the one measured on its static capture, else the ADIS16405's
-    datasheet figure."""
+    imported recording (another IMU) the one measured on its static capture, else the datasheet
+    figure of the batch's sensor (the ADIS16405's when it names none)."""
     notes = []
     bias_instability_dps = given_dps
     if bias_instability_dps is None:
@@ -97,8 +97,9 @@ def bias_instability(batch: SampleBatch, static_gyro_dps: np.ndarray, fs: float,
             notes.append(f"in-run bias instability of this IMU: {why} (the ADIS16405's datasheet "
                          f"figure does not apply; give your IMU's with --bias-instability)")
         else:
-            bias_instability_dps = adis.BIAS_STABILITY_DPS
-            bi_source = f"{adis.MODEL} datasheet"
+            sensor = getattr(batch, "sensor", None) or sensors.default()
+            bias_instability_dps = sensor.bias_stability_dps
+            bi_source = f"{sensor.name} datasheet"
     else:
         bias_instability_dps = float(bias_instability_dps)
         if not (math.isfinite(bias_instability_dps) and bias_instability_dps >= 0.0):

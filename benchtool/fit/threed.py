@@ -55,7 +55,7 @@ import numpy as np
 
 from .. import BenchtoolError
 from .. import so3
-from ..sensors import adis16405 as adis
+from .. import sensors
 from .common import (KCOLS, PARAM_NAMES, FitData, FitResult, TrackResult, g_sensitivity_excitation, pack,
                      residual_angle_deg, rotations, sigmas_from_cov, theta_to_k, unpack)
 
@@ -338,21 +338,21 @@ def _track_report(data: FitData, prob: _Problem, theta: np.ndarray) -> list:
     return out
 
 
-PRIOR_SCALE_SIGMA = 0.02
+PRIOR_SCALE_SIGMA = sensors.default().prior_scale_sigma  # 0.02; another model's: its SensorModel's
 # The fitted cross-coupling is the gyro relative to the accelerometer frame (the references come
 # from gravity): it carries both triads' axis-to-frame alignment (+-0.5 deg each on the ADIS16405),
 # not only the gyro's axis-to-axis +-0.05 deg. Each term is bounded by their sum, 1 deg (0.0175);
 # the prior's sigma is that of a uniform spread over the bound, bound / sqrt(3) = 0.0101, so that a
 # unit anywhere inside the specification is at most sqrt(3) prior sigmas out and a parameter the
 # prior sets is never pulled more than ~1.7 of its own sigma.
-PRIOR_CROSS_SIGMA_ALIGNMENT = math.radians(adis.GYRO_TO_ACCEL_ALIGNMENT_DEG) / math.sqrt(3.0)
+PRIOR_CROSS_SIGMA_ALIGNMENT = sensors.default().prior_cross_sigma_alignment
 # The default: what the fitted quantity's datasheet bound is. A session that is to set the cross
 # terms by its data needs enough tracks for it (procedures/adis16405-simulated-identification.toml).
 PRIOR_CROSS_SIGMA = PRIOR_CROSS_SIGMA_ALIGNMENT
 # the gyro's own axis-to-axis misalignment (+-0.05 deg): the narrow prior of the gyro alone
 # (`--prior datasheet`), too narrow for the gyro relative to the accelerometer frame, which is what
 # the fit estimates: kept to reproduce earlier profiles, never the default
-PRIOR_CROSS_SIGMA_AXIS_TO_AXIS = 0.001
+PRIOR_CROSS_SIGMA_AXIS_TO_AXIS = sensors.default().prior_cross_sigma_axis_to_axis  # 0.001
 # for IMUs other than the ADIS16405 (imported recordings), whose datasheet the prior above is not:
 # wide enough to leave every determined parameter to the data, and to keep an undetermined one finite
 PRIOR_WIDE_SCALE_SIGMA = 0.1
@@ -361,14 +361,24 @@ PRIOR_G_SIGMA = 0.5  # °/s/g, on the g-sensitivity when it is fitted (10x the A
 FULL_PARAM_NAMES = PARAM_NAMES + tuple(f"g_sens_{a}{b}" for a in "xyz" for b in "xyz")
 
 
-def prior_name(prior_scale_sigma: float | None, prior_cross_sigma: float | None) -> str:
+def sensor_priors(sensor=None) -> dict:
+    """The named priors of a sensor model (None: the default model, the ADIS16405):
+    {"alignment": (scale sigma, cross sigma), "datasheet": (...)}, from its description."""
+    s = sensor or sensors.default()
+    return {"alignment": (s.prior_scale_sigma, s.prior_cross_sigma_alignment),
+            "datasheet": (s.prior_scale_sigma, s.prior_cross_sigma_axis_to_axis)}
+
+
+def prior_name(prior_scale_sigma: float | None, prior_cross_sigma: float | None, sensor=None) -> str:
     """The name of a prior (replay's ``--prior`` keyword where it is one of them): "alignment" (the
-    default: 2 % scale, 0.0101 cross), "datasheet" (2 %, 0.001: the gyro's axis-to-axis figure),
-    "wide", "none", else "custom"."""
+    default: 2 % scale, 0.0101 cross on the ADIS16405), "datasheet" (2 %, 0.001: the gyro's
+    axis-to-axis figure), "wide", "none", else "custom"; ``sensor``: whose datasheet figures
+    (None: the ADIS16405's)."""
     pair = (prior_scale_sigma or None, prior_cross_sigma or None)
-    if pair == (PRIOR_SCALE_SIGMA, PRIOR_CROSS_SIGMA_ALIGNMENT):
+    named = sensor_priors(sensor)
+    if pair == named["alignment"]:
         return "alignment"
-    if pair == (PRIOR_SCALE_SIGMA, PRIOR_CROSS_SIGMA_AXIS_TO_AXIS):
+    if pair == named["datasheet"]:
         return "datasheet"
     if pair == (PRIOR_WIDE_SCALE_SIGMA, PRIOR_WIDE_CROSS_SIGMA):
         return "wide"
@@ -377,13 +387,14 @@ def prior_name(prior_scale_sigma: float | None, prior_cross_sigma: float | None)
     return "custom"
 
 
-def prior_note(prior_scale_sigma: float | None, prior_cross_sigma: float | None) -> str:
+def prior_note(prior_scale_sigma: float | None, prior_cross_sigma: float | None, sensor=None) -> str:
     """One line for the notes (and so the profile): which prior the fit used, with its figures."""
-    name = prior_name(prior_scale_sigma, prior_cross_sigma)
-    why = {"alignment": "the ADIS16405's: scale 2 %; cross-coupling the gyro relative to the accelerometer frame, "
-                        "both triads' axis-to-frame alignment",
-           "datasheet": "the ADIS16405 gyro's axis-to-axis misalignment only (narrower than the gyro-to-accelerometer "
-                        "alignment the fit estimates)",
+    name = prior_name(prior_scale_sigma, prior_cross_sigma, sensor)
+    s = sensor or sensors.default()
+    why = {"alignment": f"the {s.name}'s: scale {s.prior_scale_sigma * 100:g} %; cross-coupling the gyro relative to "
+                        f"the accelerometer frame, both triads' axis-to-frame alignment",
+           "datasheet": f"the {s.name} gyro's axis-to-axis misalignment only (narrower than the gyro-to-accelerometer "
+                        f"alignment the fit estimates)",
            "wide": "for an IMU other than the ADIS16405: wide enough to leave every determined parameter to the data",
            "none": "no prior", "custom": "set by the caller"}[name]
     if name == "none":
@@ -513,7 +524,7 @@ def _covariance(prob: _Problem, theta: np.ndarray, J: np.ndarray, scale_covarian
 
 
 def _prior_share(prob: _Problem, cov: np.ndarray, names, prior_scale_sigma: float | None,
-                 prior_cross_sigma: float | None, notes: list) -> dict:
+                 prior_cross_sigma: float | None, notes: list, sensor=None) -> dict:
     """Per parameter with a prior the share of its information that comes from the prior,
     ``(sigma / sigma_prior)^2``; notes name the parameters the prior sets or partly sets."""
     npri = len(prob.prior_idx)
@@ -525,7 +536,7 @@ def _prior_share(prob: _Problem, cov: np.ndarray, names, prior_scale_sigma: floa
         dom = [names[i] for k, i in enumerate(prob.prior_idx) if post[i] > 0.7 * prob.prior_sig[k]]
         if dom:
             wide = prior_scale_sigma is not None and prior_scale_sigma >= PRIOR_WIDE_SCALE_SIGMA
-            which = "the wide prior" if wide else f"the {prior_name(prior_scale_sigma, prior_cross_sigma)} prior"
+            which = "the wide prior" if wide else f"the {prior_name(prior_scale_sigma, prior_cross_sigma, sensor)} prior"
             notes.append(f"not determined by these tracks ({which} sets them, sigma near the prior's): "
                          + ", ".join(dom))
         # sigma from the data alone: 1/sigma^2 = 1/sigma_post^2 - 1/sigma_prior^2 (per parameter)
@@ -637,8 +648,9 @@ def fit(data: FitData, *, min_tracks: int = 3, max_iter: int = 20, wander_dps: f
         notes.append(f"Gauss-Newton stopped after {it} iterations without full convergence")
     H, cov, chi2, dof, red, scaled = _covariance(prob, theta, J, scale_covariance, notes)
     names = FULL_PARAM_NAMES[:npar]
-    notes.append(prior_note(prior_scale_sigma, prior_cross_sigma))
-    prior_fraction = _prior_share(prob, cov, names, prior_scale_sigma, prior_cross_sigma, notes)
+    sensor = getattr(data, "sensor", None)  # whose datasheet the named priors are
+    notes.append(prior_note(prior_scale_sigma, prior_cross_sigma, sensor))
+    prior_fraction = _prior_share(prob, cov, names, prior_scale_sigma, prior_cross_sigma, notes, sensor)
     sig_marg, sig_data = _sigmas_of_data(prob, H, cov, red, scaled, inst)
     full_cov = cov.copy()
     full_cov[:3, :3] += inst ** 2 * np.eye(3)
@@ -653,7 +665,7 @@ def fit(data: FitData, *, min_tracks: int = 3, max_iter: int = 20, wander_dps: f
              "sigma_data": {n: float(v) for n, v in zip(names, sig_data)},
              "sigma_data_marginal": {n: float(v) for n, v in zip(names, sig_marg)},
              "prior_sigma": {names[i]: float(prob.prior_sig[k]) for k, i in enumerate(prob.prior_idx)},
-             "prior": prior_name(prior_scale_sigma, prior_cross_sigma)}
+             "prior": prior_name(prior_scale_sigma, prior_cross_sigma, sensor)}
     if g_sensitivity:
         _g_sensitivity_report(extra, notes, theta, full_cov, names, use_g, exc)
     return FitResult("3d", b, bs, s, ss, c, cs, cov, trs, data.temperature_c, chi2, dof,

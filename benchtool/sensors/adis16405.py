@@ -142,6 +142,7 @@ SENSOR = SensorModel(
     mag_noise_gauss_rms=MAG_NOISE_GAUSS_RMS,
     gyro_axis_to_axis_deg=GYRO_AXIS_TO_AXIS_DEG, gyro_axis_to_frame_deg=GYRO_AXIS_TO_FRAME_DEG,
     accel_axis_to_axis_deg=ACCEL_AXIS_TO_AXIS_DEG, accel_axis_to_frame_deg=ACCEL_AXIS_TO_FRAME_DEG,
+    prior_scale_sigma=0.02, prior_cross_sigma_axis_to_axis=0.001,  # 0.05° = 0.00087 rad, rounded up
     iio_names=("adis16405",), spi_sclk_hz=1_000_000,
 )
 

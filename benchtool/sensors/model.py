@@ -169,6 +169,11 @@ class SensorModel:
     gyro_axis_to_frame_deg: float
     accel_axis_to_axis_deg: float
     accel_axis_to_frame_deg: float
+    # the 3d fit's priors for this part (1σ): the gyro's scale-factor error, and the cross-coupling
+    # of the gyro's own axis-to-axis figure (``--prior datasheet``); the default cross prior is
+    # :attr:`prior_cross_sigma_alignment`
+    prior_scale_sigma: float = 0.02
+    prior_cross_sigma_axis_to_axis: float = 0.001
     # other product ids that identify this model with a warning: {id: why}
     product_id_aliases: dict = field(default_factory=dict)
     iio_names: tuple = ()  # the Linux IIO device names of this part
@@ -201,6 +206,13 @@ class SensorModel:
         """The gyro's alignment relative to the accelerometer frame (what a calibration against
         gravity sees): up to the sum of both triads' axis-to-frame figures."""
         return self.gyro_axis_to_frame_deg + self.accel_axis_to_frame_deg
+
+    @property
+    def prior_cross_sigma_alignment(self) -> float:
+        """The cross-coupling prior (rad, 1σ): the gyro relative to the accelerometer frame, each term
+        bounded by :attr:`gyro_to_accel_alignment_deg`, as the sigma of a uniform spread over the bound
+        (bound / √3): a unit anywhere inside the specification is at most √3 prior sigmas out."""
+        return math.radians(self.gyro_to_accel_alignment_deg) / math.sqrt(3.0)
 
     @property
     def default_range_dps(self) -> int:
