@@ -7,10 +7,11 @@ import math
 import numpy as np
 
 from ... import protocol
-from ...sensors import adis16405 as adis
+from ... import sensors
+from ...sensors.model import DeviceInfo, SensorModel
 from ..thermal_sim import HeaterProgram, ThermalPhysics, ThermalState
 from .quat import _R2q, _q2R, _qconj, _qexp, _qmul, _rng, _rot_to_body, _rot_vec
-from .physics import (ACCEL_RANGE_G, BIAS_WANDER_TAU_S, CHUNK_SAMPLES, FIRMWARE, G0, GYRO_CLIP_FACTOR,
+from .physics import (BIAS_WANDER_TAU_S, CHUNK_SAMPLES, FIRMWARE, G0, GYRO_CLIP_FACTOR,
                       JITTER_US, LATENCY_US, MAG_DIP_DEG, MAG_FIELD_GAUSS, REFERENCE_TEMP_C, SUPPLY_NOISE_V,
                       SimErrors, TEMP_NOISE_C, TEMP_TAU_S, _UP)
 from .hand import _Bumps, _Motion, _Segment, _plan_track
@@ -25,6 +26,9 @@ class SimulatedADIS16405:
     ``advance(n)`` returns the next ``n`` samples as ``(seq, t_us, words)`` arrays (vectorised);
     ``read(n)`` the same as wire bytes, INFO frames included. The hand is a queue: each command
     starts when the previous queued one ends (or at the next sample if the queue is idle).
+
+    ``sensor``: the model simulated (its burst layout, scales, sample clock, PROD_ID and noise
+    figures; default the ADIS16405), so a second model's captures come from the same physics.
     """
 
     def __init__(self, seed: int = 0, errors: SimErrors | None = None, *, serial: str | None = None,
@@ -34,23 +38,25 @@ class SimulatedADIS16405:
                  lever_arm_m: np.ndarray | None = None, mag_dip_deg: float = MAG_DIP_DEG,
                  mag_field_gauss: float = MAG_FIELD_GAUSS, bridge_t0_us: int | None = None, seq0: int = 0,
                  vibration_deg: float = 0.0, vibration_hz: float = 9.0,
-                 bias_wander_sigma_dps: float = adis.BIAS_STABILITY_DPS,
+                 bias_wander_sigma_dps: float | None = None,
                  bias_wander_tau_s: float = BIAS_WANDER_TAU_S, firmware: str = FIRMWARE,
                  info_period: int | None = None, nominal_rate_hz: float | None = None,
-                 thermal: ThermalPhysics | None = None, heater: HeaterProgram | None = None) -> None:
-        if range_dps not in adis.GYRO_DPS_PER_LSB:
-            raise ValueError(f"gyro range must be one of {sorted(adis.GYRO_DPS_PER_LSB)} deg/s")
+                 thermal: ThermalPhysics | None = None, heater: HeaterProgram | None = None,
+                 sensor: SensorModel | None = None) -> None:
+        self.sensor = s = sensor if sensor is not None else sensors.default()
+        if range_dps not in s.gyro_dps_per_lsb:
+            raise ValueError(f"gyro range must be one of {sorted(s.gyro_dps_per_lsb)} deg/s")
         self.seed = int(seed)
         self.errors = errors if errors is not None else SimErrors.random(seed)
         self.serial = serial if serial is not None else f"SIM-{self.seed:05d}"
         self.range_dps = int(range_dps)
-        self.lsb_dps = adis.GYRO_DPS_PER_LSB[self.range_dps]
-        self.info = adis.DeviceInfo(adis.PROD_ID, smpl_prd, adis.sens_avg_for_range(self.range_dps),
+        self.lsb_dps = s.gyro_dps_per_lsb[self.range_dps]
+        self.info = DeviceInfo(s.product_id, smpl_prd, s.sens_avg_for_range(self.range_dps),
                                     0x0006, firmware, self.serial)
         self.info_frame = protocol.encode_info(self.info)
         # nominal_rate_hz: a rate the ADIS16405 cannot run at (tests of other IMUs' rates, e.g. 2 kHz);
         # the INFO frames still report smpl_prd
-        self.nominal_rate_hz = adis.nominal_rate_hz(smpl_prd) if nominal_rate_hz is None else float(nominal_rate_hz)
+        self.nominal_rate_hz = s.nominal_rate_hz(smpl_prd) if nominal_rate_hz is None else float(nominal_rate_hz)
         self.info_period = int(info_period or round(self.nominal_rate_hz))
         e = self.errors
         self.sample_rate_hz = self.nominal_rate_hz * (1.0 + e.sensor_clock_ppm * 1e-6)
@@ -83,10 +89,11 @@ class SimulatedADIS16405:
         self._vib_axis = vib_axis / np.linalg.norm(vib_axis)
         self._vib_phase = float(cfg.uniform(0, 2 * np.pi))
 
-        self.gyro_noise_dps = adis.ARW_DEG_PER_SQRT_HR / 60.0 * math.sqrt(self.sample_rate_hz)
-        self.accel_noise_g = adis.ACCEL_NOISE_G_RMS
-        self.mag_noise_gauss = adis.MAG_NOISE_GAUSS_RMS
-        self.bias_wander_sigma_dps = float(bias_wander_sigma_dps)
+        self.gyro_noise_dps = s.arw_deg_per_sqrt_hr / 60.0 * math.sqrt(self.sample_rate_hz)
+        self.accel_noise_g = s.accel_noise_g_rms
+        self.mag_noise_gauss = s.mag_noise_gauss_rms
+        self.bias_wander_sigma_dps = float(s.bias_stability_dps if bias_wander_sigma_dps is None
+                                           else bias_wander_sigma_dps)
         self.bias_wander_tau_s = float(bias_wander_tau_s)
 
         # thermal physics (thermal_sim): bias(T) curve, scale tempco, reading lag, hysteresis;
@@ -284,7 +291,7 @@ class SimulatedADIS16405:
         k = self._k + np.arange(n, dtype=np.int64)
         if n == 0:
             z3 = np.zeros((0, 3))
-            empty = (np.zeros(0, np.uint16), np.zeros(0, np.int64), np.zeros((0, adis.N_WORDS), np.uint16))
+            empty = (np.zeros(0, np.uint16), np.zeros(0, np.int64), np.zeros((0, self.sensor.n_words), np.uint16))
             return empty + ((SampleTruth(k, np.zeros(0), z3, np.zeros((0, 4)), z3, z3, np.zeros(0), z3, z3,
                                          np.zeros(0), z3),)
                             if return_truth else ())
@@ -321,12 +328,13 @@ class SimulatedADIS16405:
         gyro_lsb = np.rint(np.clip(gyro, -clip, clip) / self.lsb_dps)
         accel = (f @ e.accel_matrix.T + e.accel_bias_g + th.accel_tempco_g_per_c * d_temp
                  + self.accel_noise_g * z[:, 3:6])
-        accel_lsb = np.rint(np.clip(accel, -ACCEL_RANGE_G, ACCEL_RANGE_G) / adis.ACCEL_G_PER_LSB)
+        s = self.sensor
+        accel_lsb = np.rint(np.clip(accel, -s.accel_range_g, s.accel_range_g) / s.accel_g_per_lsb)
         mag = b_body @ e.mag_soft_iron.T + e.mag_hard_iron_gauss + self.mag_noise_gauss * z[:, 6:9]
-        mag_lsb = np.rint(mag / adis.MAG_GAUSS_PER_LSB)
-        temp_lsb = adis.temp_c_to_lsb(temp_read + TEMP_NOISE_C * z[:, 9])
-        supply_lsb = np.rint((self.supply_v + SUPPLY_NOISE_V * z[:, 10]) / adis.SUPPLY_V_PER_LSB)
-        words = adis.encode_burst(gyro_lsb, accel_lsb, mag_lsb, temp_lsb, supply_lsb)
+        mag_lsb = np.rint(mag / s.mag_gauss_per_lsb)
+        temp_lsb = s.temp_c_to_lsb(temp_read + TEMP_NOISE_C * z[:, 9])
+        supply_lsb = np.rint((self.supply_v + SUPPLY_NOISE_V * z[:, 10]) / s.supply_v_per_lsb)
+        words = s.encode_burst(gyro_lsb, accel_lsb, mag_lsb, temp_lsb, supply_lsb)
 
         seq = ((self.seq0 + k) & 0xFFFF).astype(np.uint16)
         tb = (self.bridge_t0_us + LATENCY_US + t * (self._bridge_k * 1e6)
@@ -418,7 +426,7 @@ class SimulatedADIS16405:
     # --- truth -------------------------------------------------------------------------------
     def truth(self) -> SimTruth:
         return SimTruth(
-            seed=self.seed, serial=self.serial, errors=self.errors, range_dps=self.range_dps,
+            sensor=self.sensor, seed=self.seed, serial=self.serial, errors=self.errors, range_dps=self.range_dps,
             nominal_rate_hz=self.nominal_rate_hz, sample_rate_hz=self.sample_rate_hz,
             sample_rate_bridge_hz=self.sample_rate_bridge_hz, bridge_t0_us=self.bridge_t0_us, seq0=self.seq0,
             gyro_noise_dps=self.gyro_noise_dps, accel_noise_g=self.accel_noise_g,

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from ... import protocol
-from ...sensors import adis16405 as adis
+from ...sensors.model import DeviceInfo
 from .physics import REFERENCE_TEMP_C, SimErrors
 from .truth import SimTruth, _R_list
 from .sensor import SimulatedADIS16405
@@ -23,7 +23,7 @@ class SimSession:
     data: bytes
     steps: list  # [{"step", "kind", "start", "end"}] sample indices, end exclusive
     truth: SimTruth
-    info: adis.DeviceInfo
+    info: DeviceInfo
     step_bytes: list  # [(byte_start, byte_end)] per step, for writing events between bytes
 
     @property
@@ -198,8 +198,8 @@ def held_out_motion(ses: SimSession, seed: int = 0, duration_s: float = 60.0, mo
                              warmup_tau_s=tr.warmup_tau_s, mag_dip_deg=tr.mag_dip_deg,
                              mag_field_gauss=float(np.linalg.norm(tr.mag_field_world_gauss)),
                              bias_wander_sigma_dps=tr.bias_wander_sigma_dps,
-                             nominal_rate_hz=None if abs(tr.nominal_rate_hz - adis.nominal_rate_hz(ses.info.smpl_prd)) < 1e-6
-                             else tr.nominal_rate_hz)
+                             nominal_rate_hz=None if abs(tr.nominal_rate_hz - ses.info.nominal_rate_hz) < 1e-6
+                             else tr.nominal_rate_hz, sensor=tr.sensor)
     per = motion_s + 2 * rest_s
     for _ in range(max(1, int(round(duration_s / per)))):
         sen.start_track(motion_s=motion_s, rest_s=rest_s)

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ...sensors import adis16405 as adis
+from ... import sensors
 from .quat import _q2R, _qconj, _qlog, _qmul
 from .physics import (FIRMWARE, GYRO_CLIP_FACTOR, JITTER_US, LATENCY_US, REFERENCE_TEMP_C, SimErrors,
                       TEMP_NOISE_C)
@@ -141,11 +141,13 @@ class SimTruth:
     tracks: list = field(default_factory=list)  # [TrackTruth]
     steps: list = field(default_factory=list)  # [dict] (filled by simulate_session)
     thermal: dict = field(default_factory=dict)  # ThermalPhysics.to_dict() + the heater programme
+    sensor: object = None  # the SensorModel simulated (None: the default, the ADIS16405)
 
     def to_dict(self) -> dict:
         e = self.errors
+        s = self.sensor or sensors.default()
         d = {
-            "model": adis.MODEL,
+            "model": s.name,
             "simulator": FIRMWARE,
             "seed": int(self.seed),
             "serial": self.serial,
@@ -153,7 +155,7 @@ class SimTruth:
                           " + G f + noise; R body->world, world x north y west z up",
             "gyro": {
                 "range_dps": int(self.range_dps),
-                "lsb_dps": adis.GYRO_DPS_PER_LSB[self.range_dps],
+                "lsb_dps": s.gyro_dps_per_lsb[self.range_dps],
                 "clip_dps": self.range_dps * GYRO_CLIP_FACTOR,
                 "reference_temp_c": REFERENCE_TEMP_C,
                 "bias_dps": e.gyro_bias_dps.tolist(),
@@ -161,14 +163,14 @@ class SimTruth:
                 "scale": e.gyro_scale.tolist(),
                 "cross": e.gyro_cross.tolist(),
                 "g_sensitivity_dps_per_g": e.gyro_g_sensitivity_dps_per_g.tolist(),
-                "arw_deg_per_sqrt_hr": adis.ARW_DEG_PER_SQRT_HR,
-                "noise_density_dps_per_sqrt_hz": adis.ARW_DEG_PER_SQRT_HR / 60.0,
+                "arw_deg_per_sqrt_hr": s.arw_deg_per_sqrt_hr,
+                "noise_density_dps_per_sqrt_hz": s.arw_deg_per_sqrt_hr / 60.0,
                 "noise_dps": self.gyro_noise_dps,
                 "bias_wander_sigma_dps": self.bias_wander_sigma_dps,
                 "bias_wander_tau_s": self.bias_wander_tau_s,
             },
             "accel": {
-                "lsb_g": adis.ACCEL_G_PER_LSB,
+                "lsb_g": s.accel_g_per_lsb,
                 "bias_g": e.accel_bias_g.tolist(),
                 "scale": e.accel_scale.tolist(),
                 "cross": e.accel_cross.tolist(),
@@ -176,7 +178,7 @@ class SimTruth:
                 "lever_arm_m": self.lever_arm_m.tolist(),
             },
             "mag": {
-                "lsb_gauss": adis.MAG_GAUSS_PER_LSB,
+                "lsb_gauss": s.mag_gauss_per_lsb,
                 "field_gauss": float(np.linalg.norm(self.mag_field_world_gauss)),
                 "dip_deg": self.mag_dip_deg,
                 "field_world_gauss": self.mag_field_world_gauss.tolist(),
