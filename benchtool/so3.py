@@ -379,30 +379,15 @@ def block_rotvecs_soa(A3: np.ndarray, T: np.ndarray, C3: np.ndarray, D3: np.ndar
                       jacobian: bool = False):
     """:func:`block_rotvecs` on component-first arrays: A3, C3, D3 (3, M), T (M,); returns phi (3, M)
     and dphi (3, 12, M) (the fast layout: the block axis innermost)."""
-    K = np.asarray(K, float)
     b = np.asarray(b, float)
-    G = np.linalg.inv(K)
+    K, G, detG, GA, GD, KtC = _soa_terms(A3, C3, D3, K)
     c = G @ b
-    detG = 1.0 / np.linalg.det(K)
-    GA = G @ A3
-    GD = G @ D3
-    KtC = K.T @ C3
     phi = GA - c[:, None] * T + detG * KtC + _cross_const(GD, c)
     if not jacobian:
         return phi
-    M = A3.shape[1]
-    out = np.empty((3, 12, M))
-    X = np.stack([_cross_const(GD, G[:, i]) for i in range(3)], axis=1)  # (out, i, M): GD x G[:, i]
-    out[:, :3] = -G[:, :, None] * T + X
     gxc = np.cross(G.T, c).T  # (out, i): G[:, i] x c
-    d = -G[:, :, None, None] * GA[None, None, :, :]
-    d += (G[:, :, None] * c)[..., None] * T
-    d -= (detG * G.T)[None, :, :, None] * KtC[:, None, None, :]
-    d += detG * np.eye(3)[:, None, :, None] * C3[None, :, None, :]
-    d -= gxc[:, :, None, None] * GD[None, None, :, :]
-    d -= c[None, None, :, None] * X[:, :, None, :]
-    out[:, 3:] = d.reshape(3, 9, M)
-    return phi, out
+    return phi, _soa_jacobian(G, detG, GA, GD, KtC, C3, T, (G[:, :, None] * c)[..., None] * T, gxc[:, :, None],
+                              c[:, None])
 
 
 def block_rotvecs_soa_varbias(A3: np.ndarray, T: np.ndarray, C3: np.ndarray, D3: np.ndarray, K: np.ndarray,
@@ -411,30 +396,40 @@ def block_rotvecs_soa_varbias(A3: np.ndarray, T: np.ndarray, C3: np.ndarray, D3:
     g-sensitivity times each block's mean specific force, plus the bias). The derivatives (3, 12, M)
     are with respect to ``(b_0..b_2, K row-major)`` of each block's own bias, so a parameter that
     moves block j's bias by ``u_j`` has the derivative ``sum_i dphi[:, i, j] u_j[i]``."""
-    K = np.asarray(K, float)
     b3 = np.asarray(b3, float)
-    G = np.linalg.inv(K)
+    K, G, detG, GA, GD, KtC = _soa_terms(A3, C3, D3, K)
     c = G @ b3  # (3, M)
-    detG = 1.0 / np.linalg.det(K)
-    GA = G @ A3
-    GD = G @ D3
-    KtC = K.T @ C3
     phi = GA - c * T + detG * KtC + cross(GD.T, c.T).T
     if not jacobian:
         return phi
     M = A3.shape[1]
+    gxc = np.stack([cross(np.broadcast_to(G[:, i], (M, 3)), c.T).T for i in range(3)], axis=1)  # (out, i, M)
+    return phi, _soa_jacobian(G, detG, GA, GD, KtC, C3, T, G[:, :, None, None] * (c * T)[None, None, :, :], gxc, c)
+
+
+def _soa_terms(A3: np.ndarray, C3: np.ndarray, D3: np.ndarray, K) -> tuple:
+    """The products both block kernels start from: K, G = K^-1, det G, G A, G D, K^T C."""
+    K = np.asarray(K, float)
+    G = np.linalg.inv(K)
+    return K, G, 1.0 / np.linalg.det(K), G @ A3, G @ D3, K.T @ C3
+
+
+def _soa_jacobian(G, detG, GA, GD, KtC, C3, T, cT, gxc, c) -> np.ndarray:
+    """The block kernels' derivatives (3, 12, M), the bias term's pieces given by the caller (constant
+    bias: ``gxc`` (3, 3, 1) and ``c`` (3, 1); per-block: (3, 3, M) and (3, M); ``cT`` the
+    ``G c T`` term (3, 3, 3, M)), in the same order of operations as each kernel had alone."""
+    M = GA.shape[1]
     out = np.empty((3, 12, M))
     X = np.stack([_cross_const(GD, G[:, i]) for i in range(3)], axis=1)  # (out, i, M): GD x G[:, i]
     out[:, :3] = -G[:, :, None] * T + X
-    gxc = np.stack([cross(np.broadcast_to(G[:, i], (M, 3)), c.T).T for i in range(3)], axis=1)  # (out, i, M)
     d = -G[:, :, None, None] * GA[None, None, :, :]
-    d += G[:, :, None, None] * (c * T)[None, None, :, :]
+    d += cT
     d -= (detG * G.T)[None, :, :, None] * KtC[:, None, None, :]
     d += detG * np.eye(3)[:, None, :, None] * C3[None, :, None, :]
     d -= gxc[:, :, None, :] * GD[None, None, :, :]
     d -= c[None, None, :, :] * X[:, :, None, :]
     out[:, 3:] = d.reshape(3, 9, M)
-    return phi, out
+    return out
 
 
 def _cross_const(u3: np.ndarray, v: np.ndarray) -> np.ndarray:

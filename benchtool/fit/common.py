@@ -519,6 +519,22 @@ def residual_angle_deg(tr: TrackData, R: np.ndarray) -> float:
     return float(so3.angle_deg(tr.dR_ref.T @ R))
 
 
+
+def track_results(data: FitData, Rc: dict, Rraw: dict, used, reason) -> list:
+    """The per-track report of a fit: for each track of ``data``, its :class:`TrackResult` from the
+    integrated rotations by name (``Rc`` calibrated, ``Rraw`` raw rates; a track in neither gets
+    NaN angles and its own reason); ``used(tr)`` and ``reason(tr)`` say whether the fit used it and why not."""
+    nan = float("nan")
+    out = []
+    for tr in data.tracks:
+        if tr.name not in Rc:
+            out.append(TrackResult(tr.name, False, tr.reason, tr.gravity_only, nan, nan, nan, nan, list(tr.flags)))
+            continue
+        out.append(TrackResult(tr.name, used(tr), reason(tr), tr.gravity_only, float(so3.angle_deg(Rc[tr.name])),
+                               tr.duration_s, residual_angle_deg(tr, Rraw[tr.name]),
+                               residual_angle_deg(tr, Rc[tr.name]), list(tr.flags)))
+    return out
+
 # --- g-sensitivity excitation ----------------------------------------------------------------------
 
 G_SENS_MIN_POSES = 6

@@ -67,7 +67,7 @@ import numpy as np
 
 from .. import BenchtoolError
 from .. import so3
-from .common import FitData, FitResult, TrackResult, residual_angle_deg, rotations
+from .common import FitData, FitResult, rotations, track_results
 
 OTHERS = ((1, 2), (0, 2), (0, 1))  # (M1 axis, M2 axis) for x, y, z
 AXES = "xyz"
@@ -275,16 +275,9 @@ def fit(data: FitData, *, b_halfwidth_dps: float = 0.05, b_step_dps: float = 0.0
     Rc = dict(zip((t.name for t in have), rotations(data, have, K, b)))
     Rr = dict(zip((t.name for t in have), rotations(data, have, np.eye(3), np.zeros(3))))
     used_names = {t.name for t in used}
-    trs = []
-    for tr in data.tracks:
-        if tr.name not in Rc:
-            trs.append(TrackResult(tr.name, False, tr.reason, tr.gravity_only, float("nan"), float("nan"),
-                                   float("nan"), float("nan"), list(tr.flags)))
-            continue
-        reason = tr.reason or ("" if tr.name in used_names else "gravity only: no full reference for the paper method")
-        trs.append(TrackResult(tr.name, tr.name in used_names, reason, tr.gravity_only,
-                               float(so3.angle_deg(Rc[tr.name])), tr.duration_s,
-                               residual_angle_deg(tr, Rr[tr.name]), residual_angle_deg(tr, Rc[tr.name]), list(tr.flags)))
+    trs = track_results(data, Rc, Rr, lambda tr: tr.name in used_names,
+                        lambda tr: tr.reason or ("" if tr.name in used_names
+                                                 else "gravity only: no full reference for the paper method"))
     notes.append("the paper method gives no uncertainty: sigmas are NaN")
     if len(used) < 4:
         notes.append(f"{len(used)} tracks for 4 parameters per axis: the per-axis problem is underdetermined; "

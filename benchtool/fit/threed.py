@@ -56,8 +56,8 @@ import numpy as np
 from .. import BenchtoolError
 from .. import so3
 from ..sensors import adis16405 as adis
-from .common import (KCOLS, PARAM_NAMES, FitData, FitResult, TrackResult, g_sensitivity_excitation, pack,
-                     residual_angle_deg, rotations, sigmas_from_cov, theta_to_k, unpack)
+from .common import (KCOLS, PARAM_NAMES, FitData, FitResult, g_sensitivity_excitation, pack, rotations,
+                     sigmas_from_cov, theta_to_k, track_results, unpack)
 
 RAD = math.pi / 180.0
 
@@ -326,16 +326,7 @@ def _track_report(data: FitData, prob: _Problem, theta: np.ndarray) -> list:
         Rc.update(zip((t.name for t in others), rotations(data, others, K, b)))
     withdata = [t for t in data.tracks if t.name in Rc]
     Rraw = dict(zip((t.name for t in withdata), rotations(data, withdata, np.eye(3), np.zeros(3))))
-    out = []
-    for tr in data.tracks:
-        if tr.name not in Rc:
-            out.append(TrackResult(tr.name, False, tr.reason, tr.gravity_only, float("nan"), float("nan"),
-                                   float("nan"), float("nan"), list(tr.flags)))
-            continue
-        out.append(TrackResult(tr.name, tr.used, tr.reason, tr.gravity_only, float(so3.angle_deg(Rc[tr.name])),
-                               tr.duration_s, residual_angle_deg(tr, Rraw[tr.name]),
-                               residual_angle_deg(tr, Rc[tr.name]), list(tr.flags)))
-    return out
+    return track_results(data, Rc, Rraw, lambda tr: tr.used, lambda tr: tr.reason)
 
 
 PRIOR_SCALE_SIGMA = 0.02
