@@ -28,7 +28,7 @@ from . import stream
 from .capture import open_capture
 from .safeio import atomic_write, output_target
 from .profiles import correct_accel, correct_rates, load_profile
-from .sensors import adis16405 as adis
+from . import sensors
 from .thermal import RangeTally, ScaleTally
 
 HEADER = ("t_s,seq,gyro_x_dps,gyro_y_dps,gyro_z_dps,raw_gyro_x_dps,raw_gyro_y_dps,raw_gyro_z_dps,"
@@ -110,13 +110,14 @@ def _physical_chunks(batch, profile: dict, chunk_rows: int):
 
 def csv_chunks(batch, profile: dict, chunk_rows: int = CHUNK_ROWS):
     """Yield the CSV body (bytes) in chunks of ``chunk_rows`` rows."""
+    s = getattr(batch, "sensor", None) or sensors.default()  # whose LSB the words are in
     gmult, gdec = _gyro_lsb_units(batch.gyro_dps_per_lsb)
-    amult, adec = int(round(adis.ACCEL_G_PER_LSB * 1e5)), 5
-    mmult, mdec = int(round(adis.MAG_GAUSS_PER_LSB * 1e4)), 4
-    tmult, tdec = int(round(adis.TEMP_C_PER_LSB * 100)), 2
-    t0 = int(round(adis.TEMP_C_AT_ZERO * 100))
-    assert abs(amult / 1e5 - adis.ACCEL_G_PER_LSB) < 1e-12 and abs(mmult / 1e4 - adis.MAG_GAUSS_PER_LSB) < 1e-12
-    assert abs(tmult / 100 - adis.TEMP_C_PER_LSB) < 1e-12
+    amult, adec = int(round(s.accel_g_per_lsb * 1e5)), 5
+    mmult, mdec = int(round(s.mag_gauss_per_lsb * 1e4)), 4
+    tmult, tdec = int(round(s.temp_c_per_lsb * 100)), 2
+    t0 = int(round(s.temp_c_at_zero * 100))
+    assert abs(amult / 1e5 - s.accel_g_per_lsb) < 1e-12 and abs(mmult / 1e4 - s.mag_gauss_per_lsb) < 1e-12
+    assert abs(tmult / 100 - s.temp_c_per_lsb) < 1e-12
     if getattr(batch, "is_physical", False):
         yield from _physical_chunks(batch, profile, chunk_rows)
         return

@@ -33,7 +33,7 @@ import numpy as np
 from . import BenchtoolError
 from .capture import utc_now_iso
 from .profiles import load_profile, save_profile
-from .sensors import adis16405 as adis
+from . import sensors
 
 AXES = "XYZ"
 
@@ -48,26 +48,28 @@ def _into_registers(values, lsb: float, register: str, deltas: dict) -> list:
 
 def plan(profile: dict, *, range_dps: int = 300, mag: bool = True) -> tuple[dict, dict, list]:
     """(register deltas NAME -> counts, amounts removed in physical units, notes)."""
-    if profile.get("device", {}).get("model") != adis.MODEL:
-        raise BenchtoolError(f"the profile is for a {profile.get('device', {}).get('model')!r}, not an {adis.MODEL}: "
-                             "its offsets cannot go into ADIS16405 registers")
+    s = sensors.find(profile.get("device", {}).get("model"))
+    if s is None:
+        d = sensors.DEFAULT_NAME
+        raise BenchtoolError(f"the profile is for a {profile.get('device', {}).get('model')!r}, not an {d}: "
+                             f"its offsets cannot go into {d} registers")
     notes = []
     deltas: dict = {}
     removed: dict = {}
-    w = adis.gyro_off_dps_per_lsb(range_dps)
+    w = s.gyro_off_dps_per_lsb(range_dps)
     b = np.asarray(profile["gyro"]["bias_dps"], float)
     removed["gyro_bias_dps"] = _into_registers(b, w, "GYRO_OFF", deltas)
     acc = profile.get("accel")
     if isinstance(acc, dict) and "bias_g" in acc:
         ba = np.asarray(acc["bias_g"], float)
-        removed["accel_bias_g"] = _into_registers(ba, adis.ACCL_OFF_G_PER_LSB, "ACCL_OFF", deltas)
+        removed["accel_bias_g"] = _into_registers(ba, s.offset_weight("ACCL_OFF"), "ACCL_OFF", deltas)
     else:
         notes.append("the profile has no accelerometer bias: XACCL_OFF..ZACCL_OFF left as they are")
     m = profile.get("mag")
     if isinstance(m, dict) and "hard_iron_gauss" in m:
         if mag:
             h = np.asarray(m["hard_iron_gauss"], float)
-            removed["mag_hard_iron_gauss"] = _into_registers(h, adis.MAGN_HIF_GAUSS_PER_LSB, "MAGN_HIF", deltas)
+            removed["mag_hard_iron_gauss"] = _into_registers(h, s.offset_weight("MAGN_HIF"), "MAGN_HIF", deltas)
         else:
             notes.append("magnetometer hard iron not written: the IIO driver has no attribute for XMAGN_HIF..ZMAGN_HIF "
                          "(use the FX3 board)")
@@ -117,11 +119,12 @@ def run_source(port: str, options: dict, verify_s: float, rate_hz_hint: float = 
     return src, col.gyro()[:want]
 
 
-def residual(gyro_dps: np.ndarray, expected_dps: np.ndarray) -> dict:
+def residual(gyro_dps: np.ndarray, expected_dps: np.ndarray, bias_stability_dps: float | None = None) -> dict:
     n = len(gyro_dps)
     mean = gyro_dps.mean(axis=0)
     sem = gyro_dps.std(axis=0, ddof=1) / math.sqrt(n) if n > 1 else np.full(3, np.inf)
-    allow = 3.0 * np.sqrt(sem ** 2 + adis.BIAS_STABILITY_DPS ** 2)
+    bs = sensors.default().bias_stability_dps if bias_stability_dps is None else bias_stability_dps
+    allow = 3.0 * np.sqrt(sem ** 2 + bs ** 2)
     off = np.abs(mean - expected_dps)
     return {"samples": n, "mean_dps": mean.tolist(), "expected_dps": expected_dps.tolist(),
             "sigma_of_mean_dps": sem.tolist(), "allowed_dps": allow.tolist(), "ok": bool(np.all(off <= allow))}
@@ -133,8 +136,9 @@ def write_offsets(profiles_dir, serial: str, port: str, *, verify_s: float = 5.0
     kind = port.split(":", 1)[0]
     if kind not in ("fx3", "iio"):
         raise BenchtoolError(f"--port {port}: write-offsets needs register access: fx3[:BOARD_SERIAL] or iio:deviceN")
+    s = sensors.find(p.get("device", {}).get("model")) or sensors.default()
     rng = p.get("device", {}).get("gyro_range_dps", 300)
-    rng = int(rng) if rng in adis.GYRO_DPS_PER_LSB else 300
+    rng = int(rng) if rng in s.gyro_dps_per_lsb else s.default_range_dps
     deltas, removed, notes = plan(p, range_dps=rng, mag=(kind == "fx3"))
     opts = dict(options or {})
     opts["register_deltas" if kind == "fx3" else "calibbias_deltas"] = deltas
@@ -151,7 +155,7 @@ def write_offsets(profiles_dir, serial: str, port: str, *, verify_s: float = 5.0
                              f"{len(gyro)} samples; check the stream (benchtool session --port {port})")
     b = np.asarray(p["gyro"]["bias_dps"], float)
     remainder = b - np.asarray(removed["gyro_bias_dps"])  # what the registers' resolution could not take
-    res = residual(gyro, remainder)
+    res = residual(gyro, remainder, s.bias_stability_dps)
     q = copy.deepcopy(p)
     for k in ("created", "tool_version"):
         q.pop(k, None)
@@ -197,7 +201,7 @@ def cli_device(args) -> int:
     r = write_offsets(args.profiles, args.serial, args.port, verify_s=args.verify_s, options=opts)
     for name, v in r["registers"].items():
         unit = "°/s" if "GYRO" in name else ("g" if "ACCL" in name else "gauss")
-        w = {"°/s": adis.gyro_off_dps_per_lsb(300), "g": adis.ACCL_OFF_G_PER_LSB, "gauss": adis.MAGN_HIF_GAUSS_PER_LSB}[unit]
+        w = sensors.default().offset_weight(name, 300)
         print(f"  {name:10s} {v['before']:+6d} -> {v['written']:+6d} counts (read back {v['readback']:+d}; "
               f"{v['written'] * w:+.5f} {unit})")
     res = r["residual"]

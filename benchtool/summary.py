@@ -10,7 +10,7 @@ import numpy as np
 
 from . import protocol
 from .capture import Capture, _is_index, _json_default, open_capture, steps_from_events
-from .sensors import adis16405 as adis
+from . import sensors
 
 
 # --- inspect ---------------------------------------------------------------------------------
@@ -53,7 +53,7 @@ def _facts_streamed(cap: "Capture") -> dict:
             tmax = hi if tmax is None else max(tmax, hi)
             tlast = int(tl[-1])
             n += len(b)
-    c = lambda v: adis.TEMP_C_AT_ZERO + v * adis.TEMP_C_PER_LSB  # noqa: E731
+    c = (sd.info.sensor if sd.infos else sensors.default()).temp_c  # TEMP_OUT counts -> °C
     return {"stats": sd.stats, "n": n, "t_first": t_first, "t_last": t_last, "median_us": hist.median(),
             "info": sd.info if sd.infos else None, "infos": sd.infos,
             "temp": (c(tmin), c(tmax), c(tfirst), c(tlast)) if n else None}
@@ -118,7 +118,7 @@ def _device(info, infos: list) -> tuple:
     device = None
     if info is not None:
         device = info.to_dict()
-        warn = adis.check_prod_id(info.prod_id)
+        warn = info.sensor.check_prod_id(info.prod_id)
         if warn:
             device["prod_id_warning"] = warn
     changes, prev = [], info

@@ -97,7 +97,7 @@ def test_a_second_model_through_simulate_decode_replay_to_a_profile(fake, tmp_pa
     from benchtool.sources.simulated import simulate_session
     from benchtool.sources.simulated.files import write_simulated
 
-    ses = simulate_session(5, sensor=fake, range_dps=450, serial="FAKE-00005")
+    ses = simulate_session(5, model=fake, range_dps=450, serial="FAKE-00005")
     assert ses.info.sensor is fake and ses.truth.to_dict()["model"] == fake.name
     write_simulated(ses, tmp_path / "cap", 5)
     out = replay_capture(tmp_path / "cap", profiles_dir=tmp_path / "profiles")

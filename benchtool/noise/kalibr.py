@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from ..sensors import adis16405 as adis
+from .. import sensors
 from .text import temp_range_text
 
 
@@ -15,7 +15,7 @@ def kalibr_yaml(rep: dict) -> str:
         f"# Measured by benchtool noise from {rep.get('source') or '(capture)'}: {rep.get('static_part', '')},",
         f"# {rep['n_samples']} samples, {rep['duration_s']:.1f} s at {rep['rate_hz']:.3f} Hz, "
         f"mean temperature {temp_range_text(rep, mean=True, unit='degC')}; "
-        f"{dev.get('model', adis.MODEL)} serial {dev.get('serial') or '(unknown)'}.",
+        f"{dev.get('model', sensors.DEFAULT_NAME)} serial {dev.get('serial') or '(unknown)'}.",
         "# Each value is the largest of the three axes (conservative).",
         "# *_noise_density: Allan deviation at tau = 1 s on the -1/2 slope line (white noise).",
         f"# gyroscope_random_walk: {k['gyroscope_random_walk_source']}.",

@@ -8,7 +8,8 @@ import numpy as np
 
 from .. import BenchtoolError
 from ..batch import SampleBatch
-from ..sensors import adis16405 as adis
+from .. import sensors
+from ..sensors.model import DeviceInfo, SensorModel
 from .readoff import AxisNoise, axis_noise
 
 G0 = 9.80665  # m/s^2 per g
@@ -26,7 +27,7 @@ def _f(v, nd: int = 6):
     return float(f"{v:.{nd}g}") if math.isfinite(v) else None
 
 
-def _gyro_dict(a: AxisNoise) -> dict:
+def _gyro_dict(a: AxisNoise, s: SensorModel) -> dict:
     w, b, r = a.white, a.bias, a.rrw
     d = {
         "n_samples": a.n_samples,
@@ -54,16 +55,16 @@ def _gyro_dict(a: AxisNoise) -> dict:
         "rrw_upper_bound_deg_per_hr_per_sqrt_hr": _f(216000.0 * r.upper_bound),
         "rrw_note": r.note,
         "vs_datasheet": {
-            "arw_ratio": _f(60.0 * w.coef / adis.ARW_DEG_PER_SQRT_HR, 4),
-            "bias_instability_ratio": _f(b.adev_min / adis.BIAS_STABILITY_DPS, 4),
-            "sigma_ratio": _f(a.sigma / adis.OUTPUT_NOISE_DPS_RMS, 4),
+            "arw_ratio": _f(60.0 * w.coef / s.arw_deg_per_sqrt_hr, 4),
+            "bias_instability_ratio": _f(b.adev_min / s.bias_stability_dps, 4),
+            "sigma_ratio": _f(a.sigma / s.output_noise_dps_rms, 4),
         },
         "allan": a.adev.to_dict(),
     }
     return d
 
 
-def _accel_dict(a: AxisNoise) -> dict:
+def _accel_dict(a: AxisNoise, s: SensorModel) -> dict:
     w, b, r = a.white, a.bias, a.rrw
     return {
         "n_samples": a.n_samples,
@@ -85,7 +86,7 @@ def _accel_dict(a: AxisNoise) -> dict:
         "random_walk_mg_per_sqrt_s": _f(1000.0 * r.coef) if r.coef is not None else None,
         "random_walk_upper_bound_mg_per_sqrt_s": _f(1000.0 * r.upper_bound),
         "random_walk_note": r.note,
-        "vs_datasheet": {"sigma_ratio": _f(a.sigma / adis.ACCEL_NOISE_G_RMS, 4)},
+        "vs_datasheet": {"sigma_ratio": _f(a.sigma / s.accel_noise_g_rms, 4)},
         "allan": a.adev.to_dict(),
     }
 
@@ -108,13 +109,7 @@ CONVENTIONS = {
            "mg/sqrt(Hz) = 1000 x sigma(1 s)",
 }
 
-DATASHEET = {
-    "model": adis.MODEL,
-    "arw_deg_per_sqrt_hr": adis.ARW_DEG_PER_SQRT_HR,
-    "bias_stability_dps": adis.BIAS_STABILITY_DPS,
-    "gyro_output_noise_dps_rms": adis.OUTPUT_NOISE_DPS_RMS,
-    "accel_output_noise_g_rms": adis.ACCEL_NOISE_G_RMS,
-}
+DATASHEET = sensors.default().datasheet()  # the ADIS16405's; a capture's own: its sensor's .datasheet()
 
 
 def _timing_warnings(n: int, dt_values: np.ndarray, dt_counts: np.ndarray, warns: list) -> float:
@@ -142,8 +137,8 @@ def _timing_warnings(n: int, dt_values: np.ndarray, dt_counts: np.ndarray, warns
 
 
 def imported_device(cap) -> dict | None:
-    """An imported recording's unit (model and serial from its metadata), None for an ADIS16405
-    capture: another IMU, whose noise is compared against no ADIS16405 datasheet figure."""
+    """An imported recording's unit (model and serial from its metadata), None for a capture of a
+    described model: another IMU, whose noise is compared against no datasheet figure."""
     if not getattr(cap, "is_imported", False):
         return None
     meta = getattr(cap, "meta", {}) or {}
@@ -152,8 +147,9 @@ def imported_device(cap) -> dict | None:
 
 def _assemble(n: int, tau0: float, temp_mean: float, temp_min: float, temp_max: float, g: dict, a: dict, *,
               source: str, where: str, warns: list, info, imported: dict | None = None) -> dict:
-    gd = {ax: _gyro_dict(v) for ax, v in g.items()}
-    ad = {ax: _accel_dict(v) for ax, v in a.items()}
+    s = info.sensor if info is not None else sensors.default()  # whose datasheet
+    gd = {ax: _gyro_dict(v, s) for ax, v in g.items()}
+    ad = {ax: _accel_dict(v, s) for ax, v in a.items()}
     if imported is not None:  # another IMU: the ADIS16405's datasheet is not its datasheet
         for d in (*gd.values(), *ad.values()):
             d["vs_datasheet"] = None
@@ -169,7 +165,7 @@ def _assemble(n: int, tau0: float, temp_mean: float, temp_min: float, temp_max: 
         "temp_c_range": [_f(temp_min, 5), _f(temp_max, 5)],
         "gyro": gd,
         "accel": ad,
-        "datasheet": None if imported is not None else DATASHEET,
+        "datasheet": None if imported is not None else s.datasheet(),
         "conventions": CONVENTIONS,
         "warnings": warns,
     }
@@ -178,7 +174,7 @@ def _assemble(n: int, tau0: float, temp_mean: float, temp_min: float, temp_max: 
 
 
 def noise_report(batch: SampleBatch, *, source: str = "", where: str = "", warnings: list | None = None,
-                 info: adis.DeviceInfo | None = None, imported: dict | None = None) -> dict:
+                 info: DeviceInfo | None = None, imported: dict | None = None) -> dict:
     """Noise figures of every gyro and accel axis of a static batch, as a JSON-ready dict.
     ``imported``: an imported recording's unit (:func:`imported_device`): no datasheet block and no
     ratios to the ADIS16405's figures."""

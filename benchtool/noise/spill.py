@@ -8,7 +8,7 @@ import numpy as np
 
 from .. import BenchtoolError
 from ..batch import SampleBatch
-from ..sensors import adis16405 as adis
+from .. import sensors
 from .static import STILL_ACCEL_G, STILL_BLOCK_S, STILL_GYRO_DPS, WARMUP_SMOOTH_S, WARMUP_TOL_C, static_part
 
 
@@ -29,7 +29,8 @@ class Spill:
         self.dtype["flags"] = np.uint8
         self.dtype["dt"] = np.int32
         self.n = 0
-        self.gyro_dps_per_lsb = adis.GYRO_DPS_PER_LSB[300]
+        self.sensor = sensors.default()  # the model of the words spilled (the first batch's)
+        self.gyro_dps_per_lsb = self.sensor.gyro_dps_per_lsb[300]
         self.gyro_range_dps = 300.0
         self._last_t = None
 
@@ -39,6 +40,7 @@ class Spill:
             return
         if self.n == 0:
             self.gyro_dps_per_lsb, self.gyro_range_dps = b.gyro_dps_per_lsb, b.gyro_range_dps
+            self.sensor = b.sensor or self.sensor
         cols = dict(zip(SPILL_CHANNELS, b.lsb_columns("gyro") + b.lsb_columns("accel") + [b.temp_lsb]))
         for k, v in cols.items():
             self.files[k].write(np.ascontiguousarray(v, np.int16))
@@ -117,7 +119,7 @@ def _spill_is_still(sp: Spill, i0: int, i1: int, rate_hz: float) -> bool:
     if i1 - i0 < 2 * nb:
         return True
     for ks, scale, lim in ((("gx", "gy", "gz"), sp.gyro_dps_per_lsb, STILL_GYRO_DPS),
-                           (("ax", "ay", "az"), adis.ACCEL_G_PER_LSB, STILL_ACCEL_G)):
+                           (("ax", "ay", "az"), sp.sensor.accel_g_per_lsb, STILL_ACCEL_G)):
         for k in ks:
             g = _spill_block_means(sp, k, i0, i1, nb) * scale
             if np.abs(g - np.median(g)).max() > lim:
@@ -157,9 +159,10 @@ def _spill_warmup_end(sp: Spill, rate_hz: float, tol_c: float = WARMUP_TOL_C) ->
         return 0
     tail = max(int(0.1 * n), int(60 * rate_hz))
     counts = None
-    lo_v = -2048
+    bits = sp.sensor.temp_bits
+    lo_v = -(1 << (bits - 1))
     for _, t in sp.iter_chunks("temp", n - min(n, tail), n):
-        c = np.bincount(t.astype(np.int64) - lo_v, minlength=4096)
+        c = np.bincount(t.astype(np.int64) - lo_v, minlength=1 << bits)
         counts = c if counts is None else counts + c
     cum = np.cumsum(counts)
     tot = int(cum[-1])
@@ -168,7 +171,7 @@ def _spill_warmup_end(sp: Spill, rate_hz: float, tol_c: float = WARMUP_TOL_C) ->
         return int(np.searchsorted(cum, k + 1)) + lo_v
 
     med = float(kth(tot // 2)) if tot % 2 else (kth(tot // 2 - 1) + kth(tot // 2)) / 2.0
-    final = adis.TEMP_C_AT_ZERO + med * adis.TEMP_C_PER_LSB
+    final = sp.sensor.temp_c(med)
     w = max(1, min(n, int(WARMUP_SMOOTH_S * rate_hz)))
     half = w // 2
     last = -1
@@ -178,7 +181,7 @@ def _spill_warmup_end(sp: Spill, rate_hz: float, tol_c: float = WARMUP_TOL_C) ->
         a, b = np.clip(i - half, 0, n), np.clip(i - half + w, 0, n)
         lo, hi = int(a[0]), int(b[-1])
         c = np.concatenate(([0], np.cumsum(sp.read("temp", lo, hi), dtype=np.int64)))
-        sm = adis.TEMP_C_AT_ZERO + (c[b - lo] - c[a - lo]) / np.maximum(b - a, 1) * adis.TEMP_C_PER_LSB
+        sm = sp.sensor.temp_c((c[b - lo] - c[a - lo]) / np.maximum(b - a, 1))
         out = np.flatnonzero(np.abs(sm - final) > tol_c)
         if out.size:
             last = s0 + int(out[-1])

@@ -8,7 +8,6 @@ import os
 import numpy as np
 
 from .. import BenchtoolError
-from ..sensors import adis16405 as adis
 from .dot import _dot
 from .edf import NOISE_ID_MIN_POINTS, ONE_SIGMA_CI, noise_id_lag1
 from .allan import AllanDeviation, BLOCK, _settle_alpha, _with_intervals, octave_m
@@ -330,7 +329,7 @@ def noise_report_streamed(cap, *, source: str = "", warnings: list | None = None
         tau0 = _timing_warnings(n, vals, cnts, warns)
         g, a = {}, {}
         chans = [("g", ax, "g" + ax, sp.gyro_dps_per_lsb) for ax in AXES] + \
-                [("a", ax, "a" + ax, adis.ACCEL_G_PER_LSB) for ax in AXES]
+                [("a", ax, "a" + ax, sp.sensor.accel_g_per_lsb) for ax in AXES]
         with stream.progress(len(chans), "Allan deviation", unit="axes") as bar:
             # the six axes are independent and numpy / BLAS / pread release the GIL: one thread
             # per core (each holds its own ~20 MB of windows; the spill is read with pread)
@@ -350,6 +349,6 @@ def noise_report_streamed(cap, *, source: str = "", warnings: list | None = None
             tmin = lo if tmin is None else min(tmin, lo)
             tmax = hi if tmax is None else max(tmax, hi)
         ts = s / n
-        c = lambda v: adis.TEMP_C_AT_ZERO + v * adis.TEMP_C_PER_LSB  # noqa: E731
+        c = sp.sensor.temp_c  # TEMP_OUT counts -> °C
         return _assemble(n, tau0, c(ts), c(tmin), c(tmax), g, a, source=source, where=where, warns=warns,
                          info=sd.info if sd.infos else None)

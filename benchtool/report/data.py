@@ -13,7 +13,7 @@ import numpy as np
 
 from .. import BenchtoolError, segment
 from ..capture import Capture, steps_from_events
-from ..sensors import adis16405 as adis
+from .. import sensors
 
 
 REPORT_NAME = "report.html"
@@ -23,8 +23,10 @@ NCOLS = 900  # columns of the envelope of a time series (about the axes' width i
 SPECTRUM_COLS = 300  # peak-hold columns of a spectrum (log frequency)
 AXES = "xyz"
 CROSS_IDX = ((0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1))
-ARW_DPS = adis.ARW_DEG_PER_SQRT_HR / 60.0  # datasheet ARW as sigma(1 s), deg/s
-BIAS_STAB_DPS = adis.BIAS_STABILITY_DPS
+# the ADIS16405's datasheet ARW as sigma(1 s), deg/s, and bias stability (a capture's own model's
+# figures: its noise report's "datasheet")
+ARW_DPS = sensors.default().arw_deg_per_sqrt_hr / 60.0
+BIAS_STAB_DPS = sensors.default().bias_stability_dps
 SIGNIFICANT = 3.0  # |change| / sigma above this is flagged in the comparison table
 
 # --- small helpers ---------------------------------------------------------------------------

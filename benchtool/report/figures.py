@@ -8,8 +8,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..sensors import adis16405 as adis
-from .data import (ARW_DPS, AXES, BIAS_STAB_DPS, DPI, NCOLS, WIDTH_IN, _Session, _Track, _finite, _num,
+from .. import sensors
+from .data import (AXES, DPI, NCOLS, WIDTH_IN, _Session, _Track, _finite, _num,
                    _peak_hold, envelope)
 
 
@@ -235,12 +235,14 @@ def _fig_allan(S: _Session) -> bytes:
     tt = np.concatenate(taus)
     tt = tt[np.isfinite(tt)]
     tl = np.geomspace(tt.min() / 1.5, tt.max() * 1.5, 50)
-    if rep.get("datasheet"):  # an ADIS16405 capture (an imported IMU's datasheet is not the ADIS16405's)
-        ax.plot(tl, ARW_DPS / np.sqrt(tl), color="#6a6a6a", lw=2.2, ls=(0, (7, 3)),
-                label=(f"datasheet ARW {adis.ARW_DEG_PER_SQRT_HR:g} °/√hr: "
-                       f"σ(τ) = ({adis.ARW_DEG_PER_SQRT_HR:g}/60)/√τ °/s"))
-        ax.axhline(BIAS_STAB_DPS, color="#6a6a6a", lw=2.2, ls="-.",
-                   label=f"datasheet bias stability {BIAS_STAB_DPS:g} °/s")
+    ds = rep.get("datasheet")  # the capture's model's figures (None: an imported IMU's datasheet is not ours)
+    if ds:
+        arw = ds["arw_deg_per_sqrt_hr"]
+        ax.plot(tl, arw / 60.0 / np.sqrt(tl), color="#6a6a6a", lw=2.2, ls=(0, (7, 3)),
+                label=(f"datasheet ARW {arw:g} °/√hr: "
+                       f"σ(τ) = ({arw:g}/60)/√τ °/s"))
+        ax.axhline(ds["bias_stability_dps"], color="#6a6a6a", lw=2.2, ls="-.",
+                   label=f"datasheet bias stability {ds['bias_stability_dps']:g} °/s")
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlim(tl[0], tl[-1])
@@ -350,9 +352,10 @@ def _figures(S: _Session) -> list[ReportFigure]:
         if getattr(S.cap, "is_imported", False):
             ci += " (an imported recording: no datasheet lines, the ADIS16405's figures do not apply)."
         else:
-            ci += (", against the ADIS16405 datasheet's angle random walk "
-                   f"({adis.ARW_DEG_PER_SQRT_HR:g} °/√hr, the −½ slope line) and in-run bias stability "
-                   f"({BIAS_STAB_DPS:g} °/s).")
+            s = S.info.sensor if S.info is not None else sensors.default()
+            ci += (f", against the {s.name} datasheet's angle random walk "
+                   f"({s.arw_deg_per_sqrt_hr:g} °/√hr, the −½ slope line) and in-run bias stability "
+                   f"({s.bias_stability_dps:g} °/s).")
         f = ReportFigure("allan", "allan_deviation.png", "Allan deviation of the static capture", ci)
         if S.noise_rep is not None:
             f.png = _fig_allan(S)

@@ -9,8 +9,8 @@ import numpy as np
 
 from .. import __version__
 from ..noise import temp_range_text
-from ..sensors import adis16405 as adis
-from .data import AXES, BIAS_STAB_DPS, CROSS_IDX, SIGNIFICANT, _Session, _e, _finite, _num
+from .. import sensors
+from .data import AXES, CROSS_IDX, SIGNIFICANT, _Session, _e, _finite, _num
 from .figures import ReportFigure
 
 
@@ -53,13 +53,13 @@ def _header_rows(S: _Session) -> list[tuple[str, str]]:
     info = S.info
     dev = S.meta.get("device") if isinstance(S.meta.get("device"), dict) else {}
     if info is not None:
-        warn = adis.check_prod_id(info.prod_id)
+        warn = info.sensor.check_prod_id(info.prod_id)
         pid = f"PROD_ID 0x{info.prod_id:04X}" + (f' <span class="bad">({_e(warn)})</span>' if warn else "")
-        rows.append(("Device", f"{_e(adis.MODEL)}, {pid}, gyro range ±{info.gyro_range_dps} °/s, "
+        rows.append(("Device", f"{_e(info.sensor.name)}, {pid}, gyro range ±{info.gyro_range_dps} °/s, "
                                f"firmware {_e(info.firmware or '(none reported)')}, SMPL_PRD 0x{info.smpl_prd:04X} "
                                f"(nominal {info.nominal_rate_hz:.4f} Hz)"))
     elif dev:
-        rows.append(("Device", _e(f"{dev.get('model', adis.MODEL)} (from the metadata; no INFO frame), PROD_ID "
+        rows.append(("Device", _e(f"{dev.get('model', sensors.DEFAULT_NAME)} (from the metadata; no INFO frame), PROD_ID "
                                   f"{dev.get('prod_id')}, range ±{dev.get('gyro_range_dps')} °/s, firmware "
                                   f"{dev.get('firmware')}")))
     else:
@@ -261,15 +261,16 @@ def _noise_html(S: _Session) -> str:
 
     sheet = bool(rep.get("datasheet"))  # False for an imported recording (another IMU)
     D = (lambda text: text) if sheet else (lambda text: "")  # noqa: E731
+    ds = rep.get("datasheet") or sensors.default().datasheet()  # the figures of the capture's model
     rows = [
         row("mean (°/s)", lambda d: _num(d["mean_dps"], "+.4f")),
-        row("σ per sample (°/s)", lambda d: _num(d["sigma_dps"], ".3f"), D(f"{adis.OUTPUT_NOISE_DPS_RMS:g} rms")),
-        row("ARW (°/√hr) [68 % CI]", arw, D(f"{adis.ARW_DEG_PER_SQRT_HR:g}")),
+        row("σ per sample (°/s)", lambda d: _num(d["sigma_dps"], ".3f"), D(f"{ds['gyro_output_noise_dps_rms']:g} rms")),
+        row("ARW (°/√hr) [68 % CI]", arw, D(f"{ds['arw_deg_per_sqrt_hr']:g}")),
         *([row("ARW / datasheet", lambda d: _num(d["vs_datasheet"]["arw_ratio"], ".2f"))] if sheet else []),
         row("bias instability, ADEV minimum (°/s)", lambda d: bi(d, "bias_instability_dps", ".4f"),
-            D(f"{BIAS_STAB_DPS:g}")),
+            D(f"{ds['bias_stability_dps']:g}")),
         row("bias instability (°/hr)", lambda d: bi(d, "bias_instability_deg_per_hr", ".1f"),
-            D(f"{3600 * BIAS_STAB_DPS:.1f}")),
+            D(f"{3600 * ds['bias_stability_dps']:.1f}")),
         row("at τ (s)", lambda d: _num(d["bias_instability_tau_s"], ".3g")
             + ("" if d["bias_instability_reached"] else " (not reached)")),
         row("rate random walk (°/hr/√hr)", lambda d: _num(d["rrw_deg_per_hr_per_sqrt_hr"], ".3g")
@@ -319,7 +320,7 @@ def _html(S: _Session, figs: list[ReportFigure]) -> str:
     for key in ("fig1", "fig2", "fig3", "allan", "temperature", "thermal"):
         F.setdefault(key, ReportFigure(key, "", key, "", None, "figures not drawn"))
     dev = S.meta.get("device") if isinstance(S.meta.get("device"), dict) else {}
-    model = adis.MODEL if S.info is not None else (dev.get("model") or adis.MODEL)
+    model = S.info.sensor.name if S.info is not None else (dev.get("model") or sensors.DEFAULT_NAME)
     outcome, _ = S.outcome
     oc = outcome or ("incomplete" if S.cap.is_session else "bare dump")
     title = f"Calibration report: {model} {S.serial or '(unknown serial)'}"

@@ -255,6 +255,13 @@ class SensorModel:
         rng = self.default_range_dps if range_dps is None else range_dps
         return self.gyro_dps_per_lsb[rng] * self.gyro_off_fraction_of_lsb
 
+    def offset_weight(self, name: str, range_dps: int | None = None) -> float:
+        """Physical value of one count of the offset register ``name`` (``XGYRO_OFF``, ``ACCL_OFF``,
+        ``MAGN_HIF``...): °/s at the gyro range, else one output LSB (g, gauss)."""
+        if "GYRO" in name:
+            return self.gyro_off_dps_per_lsb(range_dps)
+        return self.accel_g_per_lsb if "ACCL" in name else self.mag_gauss_per_lsb
+
     def offset_register_bits(self, name: str) -> int:
         return self.gyro_off_bits if "GYRO" in name else (self.accl_off_bits if "ACCL" in name else self.magn_hif_bits)
 

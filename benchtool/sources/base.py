@@ -15,7 +15,7 @@ bridge) and :class:`FramingSource` (burst words framed here); each implements on
 poll of its device and closing.
 
 Identification (PROD_ID, the gyro range code) follows the one policy of every source,
-:func:`benchtool.sensors.adis16405.identify`: a host-driven source reads the registers itself before
+:func:`benchtool.sensors.identify` (the policy of the model the PROD_ID names): a host-driven source reads the registers itself before
 streaming, so it refuses what that policy refuses (``force=True`` downgrades the forcible refusals to
 warnings), where a bridge that only streams records the same findings as warnings.
 """
@@ -33,7 +33,8 @@ import numpy as np
 from .. import BenchtoolError
 from .. import protocol
 from ..batch import SampleBatch
-from ..sensors import adis16405 as adis
+from .. import sensors
+from ..sensors.model import DeviceInfo
 
 __all__ = ["CaptureFailed", "DeviceGone", "FramingSource", "LinkStats", "ReaderSource", "SeqCounter", "SourceUpdate",
            "TimestampGaps", "WireFramer"]
@@ -129,7 +130,7 @@ class ReaderSource:
 
     def __init__(self, port: str, capture_writer=None, on_batch=None, stop_event: threading.Event | None = None,
                  *, read_timeout_s: float = 0.05, post_interval_s: float = 0.05, stall_s: float = 1.5,
-                 info: adis.DeviceInfo | None = None) -> None:
+                 info: DeviceInfo | None = None) -> None:
         if post_interval_s < 1 / 30:
             raise ValueError("post_interval_s must be at least 1/30 s (at most 30 updates a second)")
         self.port = str(port)
@@ -158,7 +159,7 @@ class ReaderSource:
         self._new_gaps: list = []
         self._rate_window: collections.deque = collections.deque()
         self._rate_hz: float | None = None
-        self._info_seen: adis.DeviceInfo | None = None
+        self._info_seen: DeviceInfo | None = None
         self._last_t_us = 0
         self._last_post = 0.0
 
@@ -350,7 +351,7 @@ class ReaderSource:
         if self.capture is not None:
             self.capture.samples = self.decoder.stats.frames
 
-    def _on_info(self, idx: int, info: adis.DeviceInfo) -> None:
+    def _on_info(self, idx: int, info: DeviceInfo) -> None:
         prev = self._info_seen
         self._info_seen = info
         cw = self.capture
@@ -362,7 +363,7 @@ class ReaderSource:
                 if not cw.meta.get("serial") and info.serial:
                     fields["serial"] = info.serial
                 cw.update_meta(**fields)
-                for warn in adis.identify(info.prod_id, info.sens_avg, can_refuse=False):  # a bridge only streams
+                for warn in sensors.identify(info.prod_id, info.sens_avg, can_refuse=False):  # a bridge only streams
                     cw.event("warning", message=warn, sample=idx)
                 given = cw.meta.get("serial")
                 if given and info.serial and given != info.serial:
@@ -437,7 +438,7 @@ class WireFramer:
     with an INFO frame before every sample whose running index is a multiple of ``info_period``
     (as a bridge does, about once a second)."""
 
-    def __init__(self, info: adis.DeviceInfo, info_period: int) -> None:
+    def __init__(self, info: DeviceInfo, info_period: int) -> None:
         self.info = info
         self.info_frame = protocol.encode_info(info)
         self.info_period = max(1, int(info_period))
@@ -541,7 +542,7 @@ class FramingSource(ReaderSource):
         self.force = bool(force)
         self.unit_serial = unit_serial or ""
         self.info_period = info_period
-        self.device_info: adis.DeviceInfo | None = None
+        self.device_info: DeviceInfo | None = None
         self.framer: WireFramer | None = None
         self.seq = SeqCounter()
         self.samples_emitted = 0

@@ -106,7 +106,8 @@ from pathlib import Path
 import numpy as np
 
 from .. import BenchtoolError
-from ..sensors import adis16405 as adis
+from .. import sensors
+from ..sensors.model import BRIDGE_WORDS, DeviceInfo, from_register, to_register
 from .base import STATUS_ERROR, DeviceGone, FramingSource
 
 try:
@@ -140,11 +141,11 @@ SSN_HW_END_OF_XFER = 1  # CyU3PSpiSsnCtrl_t; FX3DataStructures.vb SpiChipselectC
 DUT_OFF, DUT_3V3, DUT_5V = 0, 1, 2  # PinFunctions.h DutVoltage
 
 STREAM_EP = 0x81  # main.h ADI_STREAMING_ENDPOINT
-BURST_BYTES = 2 + 2 * adis.N_WORDS  # 26: the trigger word's readback, then 12 words (FX3Burst.vb)
-BURST_TRIGGER = bytes((adis.BURST_COMMAND >> 8, adis.BURST_COMMAND & 0xFF))  # 3E 00 on MOSI
+BURST_BYTES = 2 + 2 * BRIDGE_WORDS  # 26: the trigger word's readback, then 12 words (FX3Burst.vb)
+BURST_TRIGGER = bytes((sensors.default().burst_command >> 8, sensors.default().burst_command & 0xFF))  # 3E 00
 BURST_COUNT_FOREVER = 0xFFFFFFFF  # ~60 days at 819.2 SPS: the firmware counts buffers in a u32
 DEFAULT_DIO1_GPIO = 5  # main.c pin map of the ADI iSensor FX3 board (the Cypress kit uses 4)
-SCLK_HZ = 1_000_000  # ADIS16405 burst mode limit
+SCLK_HZ = sensors.default().spi_sclk_hz  # ADIS16405 burst mode limit, 1 MHz
 STALL_US = 25
 
 _ERR_PIPE = {errno.EPIPE, -9}  # errno, or libusb's LIBUSB_ERROR_PIPE as backend_error_code
@@ -586,11 +587,13 @@ class FX3Source(FramingSource):
             board.set_dut_supply(supply[key])
             if supply[key] != DUT_OFF and self.startup_s > 0:
                 time.sleep(self.startup_s)  # ADIS16405 power-on start-up
-        regs = {name: board.read_register(addr) for name, addr in (
-            ("PROD_ID", adis.REG_PROD_ID), ("SMPL_PRD", adis.REG_SMPL_PRD),
-            ("SENS_AVG", adis.REG_SENS_AVG), ("MSC_CTRL", adis.REG_MSC_CTRL))}
+        # PROD_ID where the default model has it names the model, whose map gives the other registers
+        prod = board.read_register(sensors.default().registers["PROD_ID"])
+        model = sensors.by_product_id(prod)
+        regs = {"PROD_ID": prod, **{name: board.read_register(model.registers[name])
+                                    for name in ("SMPL_PRD", "SENS_AVG", "MSC_CTRL")}}
         self.registers = regs
-        self.warnings += adis.identify(regs["PROD_ID"], regs["SENS_AVG"], where=self._where(), force=self.force)
+        self.warnings += model.identify(regs["PROD_ID"], regs["SENS_AVG"], where=self._where(), force=self.force)
         msc = regs["MSC_CTRL"]
         if not msc & 0x0004:
             raise BenchtoolError(f"{self._where()}: the ADIS16405's data-ready output is disabled (MSC_CTRL "
@@ -607,7 +610,7 @@ class FX3Source(FramingSource):
         board.set_spi(DR_PIN, pin)
         board.set_spi(DR_POLARITY, 1 if msc & 0x0002 else 0)
         board.set_spi(DR_ACTIVE, 1)
-        self.device_info = adis.DeviceInfo(
+        self.device_info = DeviceInfo(
             regs["PROD_ID"], regs["SMPL_PRD"], regs["SENS_AVG"], msc,
             f"EVAL-ADIS-FX3 {fwid} board {self.board_serial or '?'}"[:255], self.unit_serial)
         if self.register_deltas:
@@ -620,18 +623,19 @@ class FX3Source(FramingSource):
         read each, write the sum low byte then high byte (register write is byte-wise), read it back.
         A read-back that differs, or a sum outside the register's width, stops with one line."""
         out = {}
+        model = self.device_info.sensor if self.device_info is not None else sensors.default()
         for name, delta in deltas.items():
-            addr = adis.OFFSET_REGISTERS[name]
-            bits = adis.offset_register_bits(name)
-            before = adis.from_register(board.read_register(addr), bits)
+            addr = model.offset_registers[name]
+            bits = model.offset_register_bits(name)
+            before = from_register(board.read_register(addr), bits)
             want = before + int(delta)
             try:
-                word = adis.to_register(want, bits)
+                word = to_register(want, bits)
             except ValueError as e:
                 raise BenchtoolError(f"{self._where()}: {name} would be {want} counts: {e}; nothing more written") from e
             board.write_register_byte(addr, word & 0xFF)
             board.write_register_byte(addr + 1, word >> 8)
-            back = adis.from_register(board.read_register(addr), bits)
+            back = from_register(board.read_register(addr), bits)
             if back != want:
                 raise BenchtoolError(f"{self._where()}: {name} reads back {back} counts after writing {want}")
             out[name] = {"before": before, "written": want, "readback": back}
@@ -718,7 +722,7 @@ class FX3Source(FramingSource):
             words = np.ascontiguousarray(rec[:, 2:]).view(">u2").astype(np.uint16)
             del self._buf[: n * BURST_BYTES]
         else:
-            words = np.zeros((0, adis.N_WORDS), np.uint16)
+            words = np.zeros((0, BRIDGE_WORDS), np.uint16)
         pkt = _Packet(self._stream_bytes / BURST_BYTES - 1.0, t_us, self._raw_next, words)
         self._raw_next += n
         if not self.pclock.ready:

@@ -70,7 +70,8 @@ from pathlib import Path
 import numpy as np
 
 from .. import BenchtoolError
-from ..sensors import adis16405 as adis
+from .. import sensors
+from ..sensors.model import DeviceInfo
 from .base import DeviceGone, FramingSource, TimestampGaps
 
 # the channels of one ADIS16405 burst, in burst order (= scan index order), and their scan types
@@ -155,8 +156,9 @@ class IIOSource(FramingSource):
         self.trigger = trigger
         self.timestamp_clock = timestamp_clock
         self.buffer_length = int(buffer_length)
-        if range_dps is not None and range_dps not in adis.GYRO_DPS_PER_LSB:
-            raise BenchtoolError(f"range_dps must be one of {sorted(adis.GYRO_DPS_PER_LSB)}, not {range_dps}")
+        ranges = sensors.default().gyro_dps_per_lsb  # the driver's part (NAME)
+        if range_dps is not None and range_dps not in ranges:
+            raise BenchtoolError(f"range_dps must be one of {sorted(ranges)}, not {range_dps}")
         self.range_dps = range_dps
         self.fd: int | None = None
         self.registers: dict = {}
@@ -220,8 +222,8 @@ class IIOSource(FramingSource):
         freq = float(self._attr("sampling_frequency"))
         self.sysfs = {k: self._attr_opt(k) for k in ("sampling_frequency", "in_anglvel_scale", "in_temp0_offset",
                                                      "in_temp0_scale", "current_timestamp_clock")}
-        regs = {n: self._reg(a) for n, a in (("PROD_ID", adis.REG_PROD_ID), ("SMPL_PRD", adis.REG_SMPL_PRD),
-                                            ("SENS_AVG", adis.REG_SENS_AVG), ("MSC_CTRL", adis.REG_MSC_CTRL))}
+        model = next((m for m in sensors.models() if NAME in m.iio_names), sensors.default())
+        regs = {n: self._reg(model.registers[n]) for n in ("PROD_ID", "SMPL_PRD", "SENS_AVG", "MSC_CTRL")}
         if regs["PROD_ID"] is None:  # the driver's own debugfs file (adis16400_debugfs_init), decimal
             try:
                 regs["PROD_ID"] = int((self.debug_dir / "product_id").read_text().strip(), 0)
@@ -229,20 +231,20 @@ class IIOSource(FramingSource):
                 pass
         self.registers_read = all(v is not None for v in regs.values())
         if self.registers_read:
-            self.warnings += adis.identify(regs["PROD_ID"], regs["SENS_AVG"], where=where, force=self.force)
-            if self.range_dps is not None and adis.gyro_range_dps(regs["SENS_AVG"]) != self.range_dps:
+            self.warnings += model.identify(regs["PROD_ID"], regs["SENS_AVG"], where=where, force=self.force)
+            if self.range_dps is not None and model.gyro_range_dps(regs["SENS_AVG"]) != self.range_dps:
                 self.warnings.append(f"{where}: range_dps={self.range_dps} given, but SENS_AVG 0x{regs['SENS_AVG']:04X} "
-                                     f"selects ±{adis.gyro_range_dps(regs['SENS_AVG'])} °/s; using the register")
+                                     f"selects ±{model.gyro_range_dps(regs['SENS_AVG'])} °/s; using the register")
         else:
             prod = regs["PROD_ID"]
-            sens = adis.sens_avg_for_range(self.range_dps) if self.range_dps else adis.DEFAULT_INFO.sens_avg
+            sens = model.sens_avg_for_range(self.range_dps) if self.range_dps else model.default_sens_avg
             if prod is not None:
-                self.warnings += adis.identify(prod, sens, where=where, force=self.force)
+                self.warnings += model.identify(prod, sens, where=where, force=self.force)
                 pid = f"PROD_ID 0x{prod:04X} was read from debugfs product_id"
             else:
                 pid = "PROD_ID is the driver's probe check only (dmesg)"
-            regs = {"PROD_ID": adis.PROD_ID if prod is None else prod, "SMPL_PRD": smpl_prd_from_frequency(freq),
-                    "SENS_AVG": sens, "MSC_CTRL": adis.DEFAULT_INFO.msc_ctrl}
+            regs = {"PROD_ID": model.product_id if prod is None else prod, "SMPL_PRD": smpl_prd_from_frequency(freq),
+                    "SENS_AVG": sens, "MSC_CTRL": model.default_msc_ctrl}
             how = (f"±{self.range_dps} °/s as given (range_dps)" if self.range_dps
                    else "the power-on default ±300 °/s, unverified: give range_dps if the unit is set otherwise")
             self.warnings.append(
@@ -250,7 +252,7 @@ class IIOSource(FramingSource):
                 f"SMPL_PRD is derived from sampling_frequency {freq:g} Hz, and the gyro range is {how} "
                 f"(the driver's in_anglvel_scale ignores the range)")
         self.registers = regs
-        self.device_info = adis.DeviceInfo(regs["PROD_ID"], regs["SMPL_PRD"], regs["SENS_AVG"], regs["MSC_CTRL"],
+        self.device_info = DeviceInfo(regs["PROD_ID"], regs["SMPL_PRD"], regs["SENS_AVG"], regs["MSC_CTRL"],
                                            f"linux-iio adis16400 {self.name}", self.unit_serial)
         if self.calibbias_deltas:
             self.offset_registers = self.apply_calibbias_deltas(self.calibbias_deltas)
@@ -281,7 +283,7 @@ class IIOSource(FramingSource):
             except ValueError as e:
                 raise BenchtoolError(f"{self.name}: {attr} is not a number") from e
             want = before + int(delta)
-            bits = adis.offset_register_bits(name)
+            bits = sensors.default().offset_register_bits(name)  # the driver's part (NAME)
             if not -(1 << (bits - 1)) <= want < (1 << (bits - 1)):
                 raise BenchtoolError(f"{self.name}: {name} would be {want} counts, outside its {bits}-bit range; "
                                      "nothing more written")

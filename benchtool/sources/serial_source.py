@@ -25,7 +25,7 @@ import threading
 import time
 
 from .. import BenchtoolError
-from ..sensors import adis16405 as adis
+from ..sensors.model import DeviceInfo
 from .base import (STATUS_DISCONNECTED, STATUS_ERROR, STATUS_STALLED, STATUS_STOPPED, STATUS_STREAMING,  # noqa: F401
                    STATUS_WAITING, DeviceGone, LinkStats, ReaderSource, SourceUpdate)
 
@@ -65,7 +65,7 @@ class SerialSource(ReaderSource):
     def __init__(self, port: str, baud: int = 921600, capture_writer=None, on_batch=None,
                  stop_event: threading.Event | None = None, *, read_timeout_s: float = 0.05,
                  post_interval_s: float = 0.05, stall_s: float = 1.5, coalesce_s: float = 0.005,
-                 info: adis.DeviceInfo | None = None) -> None:
+                 info: DeviceInfo | None = None) -> None:
         super().__init__(port, capture_writer, on_batch, stop_event, read_timeout_s=read_timeout_s,
                          post_interval_s=post_interval_s, stall_s=stall_s, info=info)
         self.baud = int(baud)

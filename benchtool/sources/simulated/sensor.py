@@ -27,7 +27,7 @@ class SimulatedADIS16405:
     ``read(n)`` the same as wire bytes, INFO frames included. The hand is a queue: each command
     starts when the previous queued one ends (or at the next sample if the queue is idle).
 
-    ``sensor``: the model simulated (its burst layout, scales, sample clock, PROD_ID and noise
+    ``model``: the sensor model simulated (its burst layout, scales, sample clock, PROD_ID and noise
     figures; default the ADIS16405), so a second model's captures come from the same physics.
     """
 
@@ -42,8 +42,8 @@ class SimulatedADIS16405:
                  bias_wander_tau_s: float = BIAS_WANDER_TAU_S, firmware: str = FIRMWARE,
                  info_period: int | None = None, nominal_rate_hz: float | None = None,
                  thermal: ThermalPhysics | None = None, heater: HeaterProgram | None = None,
-                 sensor: SensorModel | None = None) -> None:
-        self.sensor = s = sensor if sensor is not None else sensors.default()
+                 model: SensorModel | None = None) -> None:
+        self.model = s = model if model is not None else sensors.default()
         if range_dps not in s.gyro_dps_per_lsb:
             raise ValueError(f"gyro range must be one of {sorted(s.gyro_dps_per_lsb)} deg/s")
         self.seed = int(seed)
@@ -291,7 +291,7 @@ class SimulatedADIS16405:
         k = self._k + np.arange(n, dtype=np.int64)
         if n == 0:
             z3 = np.zeros((0, 3))
-            empty = (np.zeros(0, np.uint16), np.zeros(0, np.int64), np.zeros((0, self.sensor.n_words), np.uint16))
+            empty = (np.zeros(0, np.uint16), np.zeros(0, np.int64), np.zeros((0, self.model.n_words), np.uint16))
             return empty + ((SampleTruth(k, np.zeros(0), z3, np.zeros((0, 4)), z3, z3, np.zeros(0), z3, z3,
                                          np.zeros(0), z3),)
                             if return_truth else ())
@@ -328,7 +328,7 @@ class SimulatedADIS16405:
         gyro_lsb = np.rint(np.clip(gyro, -clip, clip) / self.lsb_dps)
         accel = (f @ e.accel_matrix.T + e.accel_bias_g + th.accel_tempco_g_per_c * d_temp
                  + self.accel_noise_g * z[:, 3:6])
-        s = self.sensor
+        s = self.model
         accel_lsb = np.rint(np.clip(accel, -s.accel_range_g, s.accel_range_g) / s.accel_g_per_lsb)
         mag = b_body @ e.mag_soft_iron.T + e.mag_hard_iron_gauss + self.mag_noise_gauss * z[:, 6:9]
         mag_lsb = np.rint(mag / s.mag_gauss_per_lsb)
@@ -426,7 +426,7 @@ class SimulatedADIS16405:
     # --- truth -------------------------------------------------------------------------------
     def truth(self) -> SimTruth:
         return SimTruth(
-            sensor=self.sensor, seed=self.seed, serial=self.serial, errors=self.errors, range_dps=self.range_dps,
+            sensor_model=self.model, seed=self.seed, serial=self.serial, errors=self.errors, range_dps=self.range_dps,
             nominal_rate_hz=self.nominal_rate_hz, sample_rate_hz=self.sample_rate_hz,
             sample_rate_bridge_hz=self.sample_rate_bridge_hz, bridge_t0_us=self.bridge_t0_us, seq0=self.seq0,
             gyro_noise_dps=self.gyro_noise_dps, accel_noise_g=self.accel_noise_g,

@@ -199,7 +199,7 @@ def held_out_motion(ses: SimSession, seed: int = 0, duration_s: float = 60.0, mo
                              mag_field_gauss=float(np.linalg.norm(tr.mag_field_world_gauss)),
                              bias_wander_sigma_dps=tr.bias_wander_sigma_dps,
                              nominal_rate_hz=None if abs(tr.nominal_rate_hz - ses.info.nominal_rate_hz) < 1e-6
-                             else tr.nominal_rate_hz, sensor=tr.sensor)
+                             else tr.nominal_rate_hz, model=tr.sensor_model)
     per = motion_s + 2 * rest_s
     for _ in range(max(1, int(round(duration_s / per)))):
         sen.start_track(motion_s=motion_s, rest_s=rest_s)

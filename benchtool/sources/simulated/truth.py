@@ -141,11 +141,11 @@ class SimTruth:
     tracks: list = field(default_factory=list)  # [TrackTruth]
     steps: list = field(default_factory=list)  # [dict] (filled by simulate_session)
     thermal: dict = field(default_factory=dict)  # ThermalPhysics.to_dict() + the heater programme
-    sensor: object = None  # the SensorModel simulated (None: the default, the ADIS16405)
+    sensor_model: object = None  # the SensorModel simulated (None: the default, the ADIS16405)
 
     def to_dict(self) -> dict:
         e = self.errors
-        s = self.sensor or sensors.default()
+        s = self.sensor_model or sensors.default()
         d = {
             "model": s.name,
             "simulator": FIRMWARE,
