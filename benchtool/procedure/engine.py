@@ -38,7 +38,7 @@ import numpy as np
 from .. import BenchtoolError
 from ..batch import SampleBatch
 from .state import FAILED, INTERRUPTED, RUNNING, STEP_TITLES, SessionState, Series, StepInfo
-from . import steps as _steps
+from .steps import STEP_CLASSES
 
 STALLED, DISCONNECTED, STREAMING, WAITING, STOPPED, ERROR = (
     "stalled", "disconnected", "streaming", "waiting", "stopped", "error")
@@ -192,10 +192,7 @@ class Engine:
         self.accepted_tracks: list = []
         self.analysis = None
         # steps
-        classes = {"connect": _steps.ConnectStep, "identify": _steps.IdentifyStep, "warmup": _steps.WarmupStep,
-                   "static": _steps.StaticStep, "attitude": _steps.AttitudeStep, "tracks": _steps.TracksStep,
-                   "fit": _steps.FitStep, "save": _steps.SaveStep}
-        self.steps = [classes[k](self) for k in procedure.step_keys]
+        self.steps = [STEP_CLASSES[k](self) for k in procedure.step_keys]
         self.i_step = -1
         self._began = False
 
