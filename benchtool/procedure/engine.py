@@ -18,6 +18,10 @@ Time
     compresses the whole procedure together with the simulated sensor. Only link timeouts are
     wall-clock time.
 
+Samples
+    The engine is a :class:`~benchtool.procedure.store.SampleStore`: the session's samples in
+    memory (:meth:`batch` by absolute index, :meth:`release` of a long static step's head).
+
 Record
     Each step writes ``step_start`` / ``step_end`` events (sample indices into the capture's
     decoded samples, the step's measurements in ``step_end``), operator ``input`` events,
@@ -26,7 +30,6 @@ Record
 
 from __future__ import annotations
 
-import bisect
 import collections
 import queue
 import threading
@@ -36,14 +39,13 @@ import traceback
 import numpy as np
 
 from .. import BenchtoolError
-from ..batch import SampleBatch
 from .state import FAILED, INTERRUPTED, RUNNING, STEP_TITLES, SessionState, Series, StepInfo
 from .steps import STEP_CLASSES
+from .store import SampleStore
 
 STALLED, DISCONNECTED, STREAMING, WAITING, STOPPED, ERROR = (
     "stalled", "disconnected", "streaming", "waiting", "stopped", "error")
 _BAD = (STALLED, DISCONNECTED, ERROR)
-_NO_INDEX = np.zeros(0, np.int64)  # stored chunks hold no index: batch() makes it
 
 
 class _Decimator:
@@ -114,7 +116,7 @@ class _Decimator:
         return Series(np.fromiter(self.t, float, len(self.t)), np.fromiter(self.temp, float, len(self.temp)))
 
 
-class Engine:
+class Engine(SampleStore):
     def __init__(self, procedure, capture=None, *, profiles_dir="profiles", serial: str | None = None,
                  hand=None, auto: bool = False, source=None, source_label: str = "", reconnect=None,
                  on_state=None, emit_interval_s: float = 0.05, wall=time.monotonic,
@@ -153,11 +155,7 @@ class Engine:
         self._force = True
         self._pending: collections.deque = collections.deque()  # internal follow-ups (advance, redo)
         # data
-        self.n = 0
-        self._chunks: list = []  # [(start index, SampleBatch)]
-        self._starts: list = []
-        self._tail_from = 0  # chunks from here on are small (merged every so often)
-        self.released: list = []  # [(start, stop)] absolute ranges dropped from memory
+        self._init_store()
         self.t_first_us: int | None = None
         self.t_last_us: int | None = None
         self.info = None
@@ -196,165 +194,9 @@ class Engine:
         self.i_step = -1
         self._began = False
 
-    # --- the data store --------------------------------------------------------------------
-    # The session's samples as the wire's own words (uint16 (N, 12)), the bridge's t_us (int64) and
-    # seq (uint16): 34 B a sample; the absolute index is made on access, never stored. A long
-    # static step releases its head (:meth:`release`): its statistics are accumulated while it
-    # records and the fit reads its last REPLAY_STATIC_MAX_S, as replay does.
-    static_hold_s: float | None = None  # None: benchtool.replay.REPLAY_STATIC_MAX_S
-
-    def hold_s(self) -> float:
-        if self.static_hold_s is not None:
-            return float(self.static_hold_s)
-        from ..replay import REPLAY_STATIC_MAX_S
-
-        return float(REPLAY_STATIC_MAX_S)
-
-    def hold_n(self) -> int:
-        """Samples of a long static step the engine keeps (its last ``hold_s``, at the nominal rate,
-        as replay counts them)."""
-        rate = float(self.info.nominal_rate_hz) if self.info is not None else 819.2
-        return int(self.hold_s() * rate)
-
-    @staticmethod
-    def _stored(b: SampleBatch) -> SampleBatch:
-        return SampleBatch(b.seq, b.t_us, b.words, b.gyro_dps_per_lsb, b.gyro_range_dps, _NO_INDEX, phys=b.phys)
-
-    def _append(self, batch: SampleBatch) -> tuple[int, int]:
-        i0 = self.n
-        self._chunks.append((i0, self._stored(batch)))
-        self._starts.append(i0)
-        self.n += len(batch)
-        if len(self._chunks) - self._tail_from >= 256:  # merge the small chunks: cheap lookups
-            tail = self._chunks[self._tail_from:]
-            merged = self._join([(c, 0, len(c)) for _, c in tail])
-            del self._chunks[self._tail_from:]
-            del self._starts[self._tail_from:]
-            self._chunks.append((tail[0][0], merged))
-            self._starts.append(tail[0][0])
-            self._tail_from = len(self._chunks)
-        return i0, self.n
-
-    @staticmethod
-    def _join(parts) -> SampleBatch:
-        """One stored batch of the ``(chunk, a, e)`` pieces (copies: nothing else stays alive)."""
-        c0 = parts[0][0]
-        phys = None
-        if c0.phys is not None:
-            phys = {k: np.concatenate([c.phys[k][a:e] for c, a, e in parts]) for k in c0.phys}
-        return SampleBatch(np.concatenate([c.seq[a:e] for c, a, e in parts]),
-                           np.concatenate([c.t_us[a:e] for c, a, e in parts]),
-                           np.concatenate([c.words[a:e] for c, a, e in parts]),
-                           c0.gyro_dps_per_lsb, c0.gyro_range_dps, _NO_INDEX, phys=phys)
-
-    def release(self, start: int, stop: int) -> None:
-        """Drop samples [start, stop) from memory (the head of a long static step, whose statistics
-        its step has accumulated). Reading them again is a bug: :meth:`batch` says so."""
-        start, stop = max(0, int(start)), min(int(stop), self.n)
-        if stop <= start:
-            return
-        out = []
-        for s, c in self._chunks:
-            e = s + len(c)
-            if e <= start or s >= stop:
-                out.append((s, c))
-                continue
-            if s < start:
-                out.append((s, self._join([(c, 0, start - s)])))
-            if e > stop:
-                out.append((stop, self._join([(c, stop - s, len(c))])))
-        self._chunks = out
-        self._starts = [s for s, _ in out]
-        self._tail_from = len(out)
-        rs = sorted(self.released + [(start, stop)])
-        merged = [list(rs[0])]
-        for a, b in rs[1:]:
-            if a <= merged[-1][1]:
-                merged[-1][1] = max(merged[-1][1], b)
-            else:
-                merged.append([a, b])
-        self.released = [tuple(x) for x in merged]
-
-    def _check_held(self, start: int, stop: int) -> None:
-        for a, b in self.released:
-            if start < b and stop > a:
-                raise BenchtoolError(f"internal error: samples {max(a, start)}..{min(b, stop)} of the session were "
-                                     "released from memory (a long static step keeps only its last "
-                                     f"{self.hold_s():g} s)")
-
-    def held_bytes(self) -> int:
-        """Bytes of the sample arrays the engine holds (the store and its cached conversions)."""
-        tot = 0
-        for _, c in self._chunks:
-            tot += c.seq.nbytes + c.t_us.nbytes + c.words.nbytes
-            for v in (c.phys or {}).values():
-                tot += v.nbytes
-            for v in c._cache.values():
-                tot += sum(x.nbytes for x in v) if isinstance(v, tuple) else getattr(v, "nbytes", 0)
-        return int(tot)
-
-    def batch(self, start: int = 0, stop: int | None = None) -> SampleBatch:
-        """Samples [start, stop) of the session (absolute indices; ``index`` holds them)."""
-        stop = self.n if stop is None else min(int(stop), self.n)
-        start = max(0, int(start))
-        if stop <= start or not self._chunks:
-            b = SampleBatch.empty(adis_lsb(self.gyro_range_dps), self.gyro_range_dps)
-            return b
-        if self.released:
-            self._check_held(start, stop)
-        k0 = max(0, bisect.bisect_right(self._starts, start) - 1)
-        parts = []
-        for k in range(k0, len(self._chunks)):
-            s, c = self._chunks[k]
-            if s >= stop:
-                break
-            a, e = max(start, s) - s, min(stop, s + len(c)) - s
-            if e > a:
-                parts.append((c, a, e))
-        if len(parts) == 1:  # views: nothing copied, and nothing cached into the store
-            c, a, e = parts[0]
-            phys = c._phys_slice(slice(a, e)) if c.phys is not None else None
-            out = SampleBatch(c.seq[a:e], c.t_us[a:e], c.words[a:e], c.gyro_dps_per_lsb, c.gyro_range_dps,
-                              np.arange(start, stop, dtype=np.int64), phys=phys)
-        else:
-            j = self._join(parts)
-            out = SampleBatch(j.seq, j.t_us, j.words, j.gyro_dps_per_lsb, j.gyro_range_dps,
-                              np.arange(start, stop, dtype=np.int64), phys=j.phys)
-        return out
-
-    def batch_held(self, start: int = 0, stop: int | None = None) -> tuple[SampleBatch, list]:
-        """Samples [start, stop) without the released ranges: ``(batch, drops)``, ``drops`` the
-        absolute ranges left out (positions in the batch: :func:`benchtool.replay._remap`)."""
-        stop = self.n if stop is None else min(int(stop), self.n)
-        drops = [(max(a, start), min(b, stop)) for a, b in self.released if a < stop and b > start]
-        pieces, p = [], start
-        for a, b in drops:
-            pieces.append(self.batch(p, a))
-            p = b
-        pieces.append(self.batch(p, stop))
-        pieces = [x for x in pieces if len(x)]
-        if not pieces:
-            return self.batch(start, start), drops
-        return (pieces[0] if len(pieces) == 1 else SampleBatch.concat(pieces)), drops
-
     def fit_static(self) -> dict | None:
         """The static step as the track checks and the fit read it."""
         return self.static_fit_step if self.static_fit_step is not None else self.static_step
-
-    def t_us_at(self, idx: int) -> int | None:
-        if not self._chunks or idx < 0:
-            return None
-        idx = min(int(idx), self.n - 1)
-        if self.released:
-            self._check_held(idx, idx + 1)
-        k = max(0, bisect.bisect_right(self._starts, idx) - 1)
-        s, c = self._chunks[k]
-        return int(c.t_us[idx - s])
-
-    def index_at_time(self, t_us: float, start: int, stop: int | None = None) -> int:
-        """First sample index >= ``start`` whose t_us >= ``t_us`` (``stop``/n if none)."""
-        b = self.batch(start, stop)
-        return start + int(np.searchsorted(b.t_us, t_us))
 
     @property
     def fs(self) -> float:
@@ -942,9 +784,3 @@ class Engine:
             out.append("reconnect")
         out.append("abort")
         return out
-
-
-def adis_lsb(range_dps: float) -> float:
-    from ..sensors import adis16405 as adis
-
-    return adis.GYRO_DPS_PER_LSB.get(int(range_dps), 0.05)
