@@ -25,7 +25,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchtool.capture import open_capture, summarize  # noqa: E402
+from benchtool.capture import open_capture  # noqa: E402
+from benchtool.summary import summarize  # noqa: E402
 from benchtool.procedure import load_procedure  # noqa: E402
 from benchtool.session import SimBench, run_session  # noqa: E402
 
