@@ -485,6 +485,54 @@ def _focused_order(fits: dict, Tgrid: np.ndarray, tref: float) -> int:
     return min(est, key=est.get)
 
 
+def _order_cap(span: float, distinct: int, max_order: int) -> tuple[int, str]:
+    """The highest order the data can carry, and why: a short span or few distinct 0.14 °C
+    temperature steps cap it at 1, a span under MIN_SPAN_C at 2."""
+    cap, why = max_order, "significance"
+    if span < 5.0 or distinct < MIN_DISTINCT_STEPS:
+        cap, why = 1, f"span {span:.1f} °C, {distinct} distinct 0.14 °C steps"
+    elif span < MIN_SPAN_C:
+        cap, why = min(cap, 2), f"span {span:.1f} °C < {MIN_SPAN_C:g} °C"
+    return cap, why
+
+
+def _fits_by_order(bm: StillBlocks, Te: np.ndarray, tref: float, cap: int, noise: list) -> tuple[dict, dict]:
+    """The GLS fit of every order 1..cap, per axis ``(beta, cov, noise model)``, and Akaike's
+    criterion of each order (relative to order 1)."""
+    fits = {}
+    aic = {1: 0.0}
+    for o in range(1, cap + 1):
+        X = _design(Te, tref, o)
+        per = []
+        for i in range(3):
+            nm = noise[i]
+            S = nm.wander_sigma ** 2 * _gm_block_cov(bm.t_s, bm.len_s, nm.wander_tau_s) + np.diag(bm.white_var[:, i])
+            beta, cov, _, _ = _gls(bm.y[:, i], X, S)
+            per.append((beta, cov, nm))
+        fits[o] = per
+        if o >= 2:
+            # Akaike's criterion over the three axes (one order for all): the top coefficient's
+            # chi-square sum_i t_i^2 against 2 per added coefficient
+            chi2 = sum((p[0][o] / math.sqrt(p[1][o, o])) ** 2 for p in per)
+            aic[o] = aic[o - 1] - chi2 + 2.0 * len(per)
+    return fits, aic
+
+
+def _choose_order(fits: dict, aic: dict, Tgrid: np.ndarray, tref: float, cap: int, max_order: int,
+                  why: str) -> tuple[int, str]:
+    """The model's order (by :data:`ORDER_RULE`) and the reason the model states for it."""
+    if ORDER_RULE == "aic":
+        order = min(aic, key=aic.get)
+    else:
+        order = _focused_order(fits, Tgrid, tref)
+    crit = "Akaike's criterion" if ORDER_RULE == "aic" else "least expected error of the correction"
+    if cap == max_order:
+        reason = f"order {order} of 1..{cap} by {crit}"
+    else:
+        reason = f"limited to {cap} by {why}" + ("" if order == cap else f"; order {order} by {crit}")
+    return order, reason
+
+
 def fit_blocks(b: StillBlocks, *, quantity: str = "gyro", reference_temp_c: float = 34.0,
                max_order: int = 3, lag_s: float | None = None) -> ThermalModel:
     """Fit the thermal model to still blocks (see the module docstring)."""
@@ -513,42 +561,14 @@ def fit_blocks(b: StillBlocks, *, quantity: str = "gyro", reference_temp_c: floa
     if span < MIN_SPAN_C:
         warnings.append(f"span {span:.1f} °C < {MIN_SPAN_C:g} °C: the model is poorly constrained; warm up "
                         f"from colder (a cold start) or sweep wider")
-    cap, why = max_order, "significance"
-    if span < 5.0 or distinct < MIN_DISTINCT_STEPS:
-        cap, why = 1, f"span {span:.1f} °C, {distinct} distinct 0.14 °C steps"
-    elif span < MIN_SPAN_C:
-        cap, why = min(cap, 2), f"span {span:.1f} °C < {MIN_SPAN_C:g} °C"
+    cap, why = _order_cap(span, distinct, max_order)
     if lag_s == 0.0 and cap == _order_for_span(span0):
         noise = noise0
     else:
         noise = fit_noise(bm.y, _design(Te, reference_temp_c, cap), bm.t_s, bm.len_s, bm.white_var, duration)
     Tgrid = np.linspace(Te.min(), Te.max(), 25)
-    fits = {}
-    aic = {1: 0.0}
-    for o in range(1, cap + 1):
-        X = _design(Te, reference_temp_c, o)
-        Xg = _design(Tgrid, reference_temp_c, o)
-        per = []
-        for i in range(3):
-            nm = noise[i]
-            S = nm.wander_sigma ** 2 * _gm_block_cov(bm.t_s, bm.len_s, nm.wander_tau_s) + np.diag(bm.white_var[:, i])
-            beta, cov, _, _ = _gls(bm.y[:, i], X, S)
-            per.append((beta, cov, nm))
-        fits[o] = per
-        if o >= 2:
-            # Akaike's criterion over the three axes (one order for all): the top coefficient's
-            # chi-square sum_i t_i^2 against 2 per added coefficient
-            chi2 = sum((p[0][o] / math.sqrt(p[1][o, o])) ** 2 for p in per)
-            aic[o] = aic[o - 1] - chi2 + 2.0 * len(per)
-    if ORDER_RULE == "aic":
-        order = min(aic, key=aic.get)
-    else:
-        order = _focused_order(fits, Tgrid, reference_temp_c)
-    crit = "Akaike's criterion" if ORDER_RULE == "aic" else "least expected error of the correction"
-    if cap == max_order:
-        reason = f"order {order} of 1..{cap} by {crit}"
-    else:
-        reason = f"limited to {cap} by {why}" + ("" if order == cap else f"; order {order} by {crit}")
+    fits, aic = _fits_by_order(bm, Te, reference_temp_c, cap, noise)
+    order, reason = _choose_order(fits, aic, Tgrid, reference_temp_c, cap, max_order, why)
     X = _design(Te, reference_temp_c, order)
     Xg = _design(Tgrid, reference_temp_c, order)
     per = []
