@@ -17,12 +17,6 @@ class AttitudeStep(StillStep):
     key = "attitude"
     kind = "attitude"
 
-    def duration_s(self) -> float:
-        return self.p.attitude.duration_s
-
-    def max_restarts_n(self) -> int:
-        return self.p.static.max_restarts
-
     def begin(self) -> None:
         super().begin()
         self.instruction = "Keep the sensor still: gravity and the magnetic field give the start attitude."

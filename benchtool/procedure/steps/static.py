@@ -20,12 +20,6 @@ class StaticStep(StillStep):
     key = "static"
     kind = "static"
 
-    def duration_s(self) -> float:
-        return self.p.static.duration_s
-
-    def max_restarts_n(self) -> int:
-        return self.p.static.max_restarts
-
     def _start(self) -> None:
         super()._start()
         from ...noise import LiveAllan

@@ -14,13 +14,12 @@ class StillStep(Step):
     """A still capture of ``duration_s`` with motion detection: motion restarts it (after the
     sensor is still again); after ``max_restarts`` restarts it fails."""
 
-    duration_key = ""
-    max_restarts = 5
     overridable = True
     max_auto_redos = 1
 
     def duration_s(self) -> float:
-        raise NotImplementedError
+        """The capture's length: the ``duration_s`` of the procedure's section of this step."""
+        return getattr(self.p, self.key).duration_s
 
     def begin(self) -> None:
         self.attempt += 1
@@ -101,7 +100,9 @@ class StillStep(Step):
             self._complete(a + k)
 
     def max_restarts_n(self) -> int:
-        return self.max_restarts
+        """Restarts after motion before the step fails: the static section's ``max_restarts``
+        (every still step's)."""
+        return self.p.static.max_restarts
 
     def _live_check(self, b) -> str | None:
         """A step's own live check on still data (a failure message, or None)."""
