@@ -15,7 +15,6 @@ from .still import StillStep
 
 class AttitudeStep(StillStep):
     key = "attitude"
-    kind = "attitude"
 
     def begin(self) -> None:
         super().begin()

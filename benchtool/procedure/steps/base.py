@@ -14,6 +14,10 @@ class Step:
     interruptible = True
     max_auto_redos = 0
 
+    def __init_subclass__(cls, **kw) -> None:
+        super().__init_subclass__(**kw)
+        cls.kind = cls.__dict__.get("kind", cls.key)  # the events' step kind: the key unless the class says
+
     def __init__(self, engine) -> None:
         self.e = engine
         self.p = engine.p

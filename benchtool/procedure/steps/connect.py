@@ -11,7 +11,6 @@ from .base import Step
 
 class ConnectStep(Step):
     key = "connect"
-    kind = "connect"
     overridable = True
     max_auto_redos = 2
 

@@ -25,7 +25,6 @@ def _thermal_fit(batch, steps):
 
 class FitStep(Step):
     key = "fit"
-    kind = "fit"
     overridable = True
 
     def __init__(self, engine) -> None:

@@ -11,7 +11,6 @@ from .base import Step
 
 class IdentifyStep(Step):
     key = "identify"
-    kind = "identify"
 
     def __init__(self, engine) -> None:
         super().__init__(engine)

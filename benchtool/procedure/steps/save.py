@@ -14,7 +14,6 @@ from .base import Step
 
 class SaveStep(Step):
     key = "save"
-    kind = "save"
 
     def __init__(self, engine) -> None:
         super().__init__(engine)

@@ -18,7 +18,6 @@ from .still import StillStep
 
 class StaticStep(StillStep):
     key = "static"
-    kind = "static"
 
     def _start(self) -> None:
         super()._start()

@@ -14,7 +14,6 @@ from .base import Step
 
 class WarmupStep(Step):
     key = "warmup"
-    kind = "warmup"
     overridable = True
     interruptible = False
     BIN_S = 0.5
