@@ -304,6 +304,15 @@ def _fig_temperature(S: _Session) -> bytes:
     return _png(fig)
 
 
+def _drawn(f: ReportFigure, ok: bool, draw, missing) -> ReportFigure:
+    """``f`` with its PNG (``draw()``) when ``ok``, else with the reason it is missing (``missing()``)."""
+    if ok:
+        f.png = draw()
+    else:
+        f.missing = missing()
+    return f
+
+
 def _figures(S: _Session) -> list[ReportFigure]:
     import matplotlib
 
@@ -315,35 +324,23 @@ def _figures(S: _Session) -> list[ReportFigure]:
                          "The gyro rate of each axis during the static capture (°/s against time), as the paper's "
                          "Fig. 1; long records are drawn as the min/max envelope per pixel column. "
                          + (f"Static part: {S.static_where}." if S.static_where else ""))
-        if S.static_batch is not None and len(S.static_batch) >= 2:
-            f.png = _fig_static(S)
-        else:
-            f.missing = S.noise_error or "no static capture"
-        out.append(f)
+        out.append(_drawn(f, S.static_batch is not None and len(S.static_batch) >= 2, lambda: _fig_static(S),
+                          lambda: S.noise_error or "no static capture"))
 
         f = ReportFigure("fig2", "fig2_spectrum.png", "Fig. 2: single-sided amplitude spectrum per track",
                          "Amplitude spectrum |ω(f)| of the raw gyro rate over each track (Hann window, amplitude "
                          "normalised: a sinusoid of amplitude A peaks at A), drawn as the peak per column of log "
                          "frequency. The check: at least 99 % of the non-DC energy lies below fs/10, i.e. the "
                          "motion lies well below half the sample rate (the paper's Nyquist-Shannon argument).")
-        if specs:
-            f.png = _fig_spectrum(S, specs)
-        else:
-            f.missing = "no track captured"
-        out.append(f)
+        out.append(_drawn(f, bool(specs), lambda: _fig_spectrum(S, specs), lambda: "no track captured"))
 
         f = ReportFigure("fig3", "fig3_rate_difference.png",
                          "Fig. 3: angular-rate difference before and after calibration",
                          "δω = ω_raw − ω_calibrated per axis over the tracks (°/s against session time), as the "
                          "paper's Fig. 3: the bias at rest, plus the scale-factor and cross-coupling corrections "
                          "while the sensor turns. Shaded: the tracks.")
-        if S.fit is None:
-            f.missing = f"no fit: {S.st.no_fit}"
-        elif not fdiff:
-            f.missing = "no track captured"
-        else:
-            f.png = _fig_rate_difference(S, fdiff)
-        out.append(f)
+        out.append(_drawn(f, S.fit is not None and bool(fdiff), lambda: _fig_rate_difference(S, fdiff),
+                          lambda: f"no fit: {S.st.no_fit}" if S.fit is None else "no track captured"))
 
         ci = ("Overlapping Allan deviation of each gyro axis at octave τ with 68 % confidence intervals "
               "(chi-squared, Greenhall EDF)")
@@ -354,11 +351,8 @@ def _figures(S: _Session) -> list[ReportFigure]:
                    f"({adis.ARW_DEG_PER_SQRT_HR:g} °/√hr, the −½ slope line) and in-run bias stability "
                    f"({BIAS_STAB_DPS:g} °/s).")
         f = ReportFigure("allan", "allan_deviation.png", "Allan deviation of the static capture", ci)
-        if S.noise_rep is not None:
-            f.png = _fig_allan(S)
-        else:
-            f.missing = S.noise_error or "no static capture"
-        out.append(f)
+        out.append(_drawn(f, S.noise_rep is not None, lambda: _fig_allan(S),
+                          lambda: S.noise_error or "no static capture"))
 
         from .. import report_thermal
 
@@ -367,11 +361,9 @@ def _figures(S: _Session) -> list[ReportFigure]:
                          "temperature, the fitted bias(T) polynomial and its ±3σ band (the wander's correlation "
                          "accounted for), over the fitted range only: the thermal model is never extrapolated.")
         tm, why = report_thermal.fit_for_report(S.batch, S.steps)
-        if tm is not None:
-            f.png = report_thermal.fig_bias_temperature(tm, report_thermal.saved_model(S.previous))
-        else:
-            f.missing = why
-        out.append(f)
+        out.append(_drawn(f, tm is not None,
+                          lambda: report_thermal.fig_bias_temperature(tm, report_thermal.saved_model(S.previous)),
+                          lambda: why))
 
         f = ReportFigure("temperature", "temperature.png", "Temperature over the session",
                          "The sensor's temperature (°C) against session time, with the temperature of the data the "
