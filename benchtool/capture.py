@@ -204,15 +204,20 @@ class CaptureWriter:
                                            else f"cannot write {path}: {e}; {kept}", err, path)
         return self.fault
 
+    def _check_writable(self) -> None:
+        """Raise unless the capture takes writes: ValueError once closed, :attr:`fault` after a write
+        fault (called with the file's lock held)."""
+        if self.closed:
+            raise ValueError(f"capture {self.path} is closed")
+        if self.fault is not None:
+            raise self.fault
+
     # raw bytes
     def write(self, data: bytes) -> None:
         """Append ``data`` to raw.bin exactly as given; fsync if one is due. After a write fault
         (see the class doc) raises :attr:`fault` without writing."""
         with self._raw_lock:
-            if self.closed:
-                raise ValueError(f"capture {self.path} is closed")
-            if self.fault is not None:
-                raise self.fault
+            self._check_writable()
             try:
                 view = memoryview(bytes(data)) if data else None
                 while view:
@@ -285,10 +290,7 @@ class CaptureWriter:
         rec.update(fields)
         line = (json.dumps(rec, default=_json_default, ensure_ascii=False, allow_nan=True) + "\n").encode("utf-8")
         with self._log_lock:
-            if self.closed:
-                raise ValueError(f"capture {self.path} is closed")
-            if self.fault is not None:
-                raise self.fault
+            self._check_writable()
             try:
                 _write_all(self._ev_fd, line)
                 os.fsync(self._ev_fd)
