@@ -390,11 +390,11 @@ class TrackResult:
 
     @property
     def drift_before_dpm(self) -> float:
-        return self.residual_before_deg / self.duration_s * 60.0 if self.duration_s > 0 else float("nan")
+        return drift_dpm(self.residual_before_deg, self.duration_s)
 
     @property
     def drift_after_dpm(self) -> float:
-        return self.residual_after_deg / self.duration_s * 60.0 if self.duration_s > 0 else float("nan")
+        return drift_dpm(self.residual_after_deg, self.duration_s)
 
     def to_dict(self) -> dict:
         return {"name": self.name, "used": bool(self.used), "reason": self.reason,
@@ -402,6 +402,11 @@ class TrackResult:
                 "duration_s": _f(self.duration_s), "residual_before_deg": _f(self.residual_before_deg),
                 "residual_after_deg": _f(self.residual_after_deg), "drift_before_dpm": _f(self.drift_before_dpm),
                 "drift_after_dpm": _f(self.drift_after_dpm), "flags": list(self.flags)}
+
+
+def drift_dpm(residual_deg: float, duration_s: float) -> float:
+    """A track's attitude residual per minute of the track (°/min; NaN without a duration)."""
+    return residual_deg / duration_s * 60.0 if duration_s > 0 else float("nan")
 
 
 def _f(x) -> float:

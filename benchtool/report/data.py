@@ -13,6 +13,7 @@ import numpy as np
 
 from .. import BenchtoolError, segment
 from ..capture import Capture, steps_from_events
+from ..fit.common import drift_dpm
 from ..sensors import adis16405 as adis
 
 
@@ -258,11 +259,11 @@ class _Track:
 
     @property
     def drift_before(self) -> float:
-        return self.res_before / self.duration_s * 60.0 if self.duration_s > 0 else float("nan")
+        return drift_dpm(self.res_before, self.duration_s)
 
     @property
     def drift_after(self) -> float:
-        return self.res_after / self.duration_s * 60.0 if self.duration_s > 0 else float("nan")
+        return drift_dpm(self.res_after, self.duration_s)
 
 
 class _Session:
