@@ -87,14 +87,35 @@ def _sha256(path: Path) -> str:
     return sha256_of(path)[0]
 
 
-def read_text(path: str | os.PathLike) -> tuple[str, dict]:
-    """The text of a (possibly gzip/bzip2/xz compressed) file and facts about it (path, sha256 of
-    the bytes as stored and, when compressed, of the uncompressed data)."""
-    p = Path(path)
+def _check_file(p: Path) -> None:
     if not p.exists():
         raise BenchtoolError(f"no such file: {p}")
     if p.is_dir():
         raise BenchtoolError(f"{p} is a directory, not a recording file")
+
+
+_COMPRESSIONS = (("gzip", b"\x1f\x8b", gzip), ("bzip2", b"BZh", bz2), ("xz", b"\xfd7zXZ\x00", lzma))
+
+
+def _compression(head: bytes):
+    """``(name, module)`` of the compression a file's first bytes show (gzip, bzip2, xz; each
+    module has ``decompress`` and ``open``), or ``(None, None)``."""
+    for name, magic, mod in _COMPRESSIONS:
+        if head[:len(magic)] == magic:
+            return name, mod
+    return None, None
+
+
+def _binary_error(p: Path) -> BenchtoolError:
+    return BenchtoolError(f"{p} is not a text file (binary data; a .npz/.mat/.bag recording must be "
+                          "exported to CSV or text first)")
+
+
+def read_text(path: str | os.PathLike) -> tuple[str, dict]:
+    """The text of a (possibly gzip/bzip2/xz compressed) file and facts about it (path, sha256 of
+    the bytes as stored and, when compressed, of the uncompressed data)."""
+    p = Path(path)
+    _check_file(p)
     try:
         raw = p.read_bytes()
     except OSError as e:
@@ -102,16 +123,10 @@ def read_text(path: str | os.PathLike) -> tuple[str, dict]:
     info = {"path": str(p.resolve()), "bytes": len(raw), "sha256": hashlib.sha256(raw).hexdigest()}
     if not raw:
         raise BenchtoolError(f"{p} is empty")
-    comp = None
-    if raw[:2] == b"\x1f\x8b":
-        comp, opener = "gzip", gzip.decompress
-    elif raw[:3] == b"BZh":
-        comp, opener = "bzip2", bz2.decompress
-    elif raw[:6] == b"\xfd7zXZ\x00":
-        comp, opener = "xz", lzma.decompress
+    comp, mod = _compression(raw)
     if comp is not None:
         try:
-            raw = opener(raw)
+            raw = mod.decompress(raw)
         except (OSError, EOFError, zlib.error, lzma.LZMAError, ValueError) as e:
             raise BenchtoolError(f"{p} looks {comp}-compressed but cannot be decompressed ({e})") from e
         info["compression"] = comp
@@ -119,8 +134,7 @@ def read_text(path: str | os.PathLike) -> tuple[str, dict]:
         if not raw:
             raise BenchtoolError(f"{p} is empty (after {comp} decompression)")
     if b"\x00" in raw[:65536]:
-        raise BenchtoolError(f"{p} is not a text file (binary data; a .npz/.mat/.bag recording must be "
-                             "exported to CSV or text first)")
+        raise _binary_error(p)
     try:
         text = raw.decode("utf-8-sig")
     except UnicodeDecodeError:
@@ -206,10 +220,7 @@ def _text_chunks(path, info: dict, encoding: str = "utf-8-sig"):
     import codecs
 
     p = Path(path)
-    if not p.exists():
-        raise BenchtoolError(f"no such file: {p}")
-    if p.is_dir():
-        raise BenchtoolError(f"{p} is a directory, not a recording file")
+    _check_file(p)
     try:
         digest, size = sha256_of(p)
         with open(p, "rb") as fh:
@@ -219,13 +230,8 @@ def _text_chunks(path, info: dict, encoding: str = "utf-8-sig"):
     info.update(path=str(p.resolve()), bytes=size, sha256=digest)
     if not size:
         raise BenchtoolError(f"{p} is empty")
-    comp, opener = None, open
-    if head[:2] == b"\x1f\x8b":
-        comp, opener = "gzip", gzip.open
-    elif head[:3] == b"BZh":
-        comp, opener = "bzip2", bz2.open
-    elif head[:6] == b"\xfd7zXZ\x00":
-        comp, opener = "xz", lzma.open
+    comp, mod = _compression(head)
+    opener = open if mod is None else mod.open
     if comp is not None:
         info["compression"] = comp
     h = hashlib.sha256()
@@ -243,8 +249,7 @@ def _text_chunks(path, info: dict, encoding: str = "utf-8-sig"):
                 if comp is not None and not raw:
                     raise BenchtoolError(f"{p} is empty (after {comp} decompression)")
                 if b"\x00" in raw[:65536]:
-                    raise BenchtoolError(f"{p} is not a text file (binary data; a .npz/.mat/.bag recording "
-                                         "must be exported to CSV or text first)")
+                    raise _binary_error(p)
                 first = False
             h.update(raw)
             total += len(raw)
