@@ -431,27 +431,45 @@ def _ids(p: dict) -> dict:
     return {k: int(v) for k, v in ids.items() if isinstance(v, int)} if isinstance(ids, dict) else {}
 
 
+def _flight_stack_values(m: Model):
+    """What PX4 and ArduPilot both take, in their units: the gyro bias (rad/s), the accelerometer
+    bias (m/s^2), its scale as a factor (1 / (1 + scale)) and the symmetric soft-iron matrix
+    (None without a magnetometer calibration)."""
+    Ss = None if m.S is None else 0.5 * (m.S + m.S.T)
+    return m.b_dps * D2R, m.ba_g * G0, 1.0 / np.diag(m.Ma), Ss
+
+
+def _per_axis(out: dict, *columns) -> None:
+    """``out[name.format(axis)] = float(values[i])`` for the axes X, Y, Z in turn and, per axis, each
+    ``(name, values)`` column in order (the parameter file's order)."""
+    for i, ax in enumerate("XYZ"):
+        for name, v in columns:
+            out[name.format(ax)] = float(v[i])
+
+
+def _off_diagonal(out: dict, names, Ss: np.ndarray) -> None:
+    """The xy, xz and yz elements of the symmetric ``Ss`` under ``names``."""
+    for name, (i, j) in zip(names, ((0, 1), (0, 2), (1, 2))):
+        out[name] = float(Ss[i, j])
+
+
+def _flight_stack_omissions(p: dict, m: Model, ms: dict) -> list:
+    """What neither PX4 nor ArduPilot can hold: the gyro's scale, cross-coupling and g-sensitivity,
+    the accelerometer's misalignment, and the thermal models' omissions."""
+    return _omissions_common(m, gyro_scale=False, gyro_cross=False, gsens=False, accel_cross=False) \
+        + _thermal_omissions(p, ms)
+
+
 def px4_params(m: Model) -> dict:
     """PX4 parameter name -> value (float; ints for ids)."""
     out = {}
-    b = m.b_dps * D2R
-    for i, ax in enumerate("XYZ"):
-        out[f"CAL_GYRO0_{ax}OFF"] = float(b[i])
-    ba = m.ba_g * G0
-    sc = 1.0 / np.diag(m.Ma)
-    for i, ax in enumerate("XYZ"):
-        if m.accel_level is not None:
-            out[f"CAL_ACC0_{ax}OFF"] = float(ba[i])
-        if m.accel_level in ("scale", "full"):
-            out[f"CAL_ACC0_{ax}SCALE"] = float(sc[i])
-    if m.S is not None:
-        Ss = 0.5 * (m.S + m.S.T)
-        for i, ax in enumerate("XYZ"):
-            out[f"CAL_MAG0_{ax}OFF"] = float(m.h_gauss[i])
-            out[f"CAL_MAG0_{ax}SCALE"] = float(Ss[i, i])
-        out["CAL_MAG0_XODIAG"] = float(Ss[0, 1])
-        out["CAL_MAG0_YODIAG"] = float(Ss[0, 2])
-        out["CAL_MAG0_ZODIAG"] = float(Ss[1, 2])
+    b, ba, sc, Ss = _flight_stack_values(m)
+    _per_axis(out, ("CAL_GYRO0_{}OFF", b))
+    _per_axis(out, *([("CAL_ACC0_{}OFF", ba)] if m.accel_level is not None else []),
+              *([("CAL_ACC0_{}SCALE", sc)] if m.accel_level in ("scale", "full") else []))
+    if Ss is not None:
+        _per_axis(out, ("CAL_MAG0_{}OFF", m.h_gauss), ("CAL_MAG0_{}SCALE", np.diag(Ss)))
+        _off_diagonal(out, ("CAL_MAG0_XODIAG", "CAL_MAG0_YODIAG", "CAL_MAG0_ZODIAG"), Ss)
     return out
 
 
@@ -459,8 +477,7 @@ def export_px4(p: dict, m: Model) -> tuple[str, list]:
     params = px4_params(m)
     ids = _ids(p)
     ms = _thermal_models(p)
-    omitted = _omissions_common(m, gyro_scale=False, gyro_cross=False, gsens=False, accel_cross=False) \
-        + _thermal_omissions(p, ms)
+    omitted = _flight_stack_omissions(p, m, ms)
     id_lines = []
     for kind, name in (("gyro", "CAL_GYRO0_ID"), ("accel", "CAL_ACC0_ID"), ("mag", "CAL_MAG0_ID")):
         if kind in ids:
@@ -506,26 +523,16 @@ def export_px4(p: dict, m: Model) -> tuple[str, list]:
 
 def ardupilot_params(m: Model) -> dict:
     out = {}
-    b = m.b_dps * D2R
-    for i, ax in enumerate("XYZ"):
-        out[f"INS_GYROFFS_{ax}"] = float(b[i])
-    ba = m.ba_g * G0
-    sc = 1.0 / np.diag(m.Ma)
+    b, ba, sc, Ss = _flight_stack_values(m)
+    _per_axis(out, ("INS_GYROFFS_{}", b))
     if m.accel_level is not None:
-        for i, ax in enumerate("XYZ"):
-            out[f"INS_ACCOFFS_{ax}"] = float(ba[i])
+        _per_axis(out, ("INS_ACCOFFS_{}", ba))
     if m.accel_level in ("scale", "full"):
-        for i, ax in enumerate("XYZ"):
-            out[f"INS_ACCSCAL_{ax}"] = float(sc[i])
-    if m.S is not None:
-        Ss = 0.5 * (m.S + m.S.T)
-        for i, ax in enumerate("XYZ"):
-            out[f"COMPASS_OFS_{ax}"] = float(-m.h_gauss[i] * 1000.0)
-        for i, ax in enumerate("XYZ"):
-            out[f"COMPASS_DIA_{ax}"] = float(Ss[i, i])
-        out["COMPASS_ODI_X"] = float(Ss[0, 1])
-        out["COMPASS_ODI_Y"] = float(Ss[0, 2])
-        out["COMPASS_ODI_Z"] = float(Ss[1, 2])
+        _per_axis(out, ("INS_ACCSCAL_{}", sc))
+    if Ss is not None:
+        _per_axis(out, ("COMPASS_OFS_{}", -m.h_gauss * 1000.0))  # milligauss
+        _per_axis(out, ("COMPASS_DIA_{}", np.diag(Ss)))
+        _off_diagonal(out, ("COMPASS_ODI_X", "COMPASS_ODI_Y", "COMPASS_ODI_Z"), Ss)
     return out
 
 
@@ -534,8 +541,7 @@ def export_ardupilot(p: dict, m: Model) -> tuple[str, list]:
     ids = _ids(p)
     ms = _thermal_models(p)
     tc, tc_lines, tc_omitted = ardupilot_thermal_params(p)
-    omitted = _omissions_common(m, gyro_scale=False, gyro_cross=False, gsens=False, accel_cross=False) \
-        + _thermal_omissions(p, ms) + tc_omitted
+    omitted = _flight_stack_omissions(p, m, ms) + tc_omitted
     if tc:
         tc_doc = [
             "# Thermal compensation (AP_InertialSensor_tempcal), before the offsets; one range per IMU:",
