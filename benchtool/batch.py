@@ -66,29 +66,28 @@ class SampleBatch:
         x = np.nan_to_num((self.phys[key] - zero) / per_lsb, nan=0.0, posinf=0.0, neginf=0.0)
         return np.rint(np.clip(x, -(2.0 ** 31 - 1), 2.0 ** 31 - 1)).astype(np.int32)
 
+    def _lsb(self, key: str, phys_key: str, per_lsb: float, decode, cols, zero: float = 0.0) -> np.ndarray:
+        """Channel ``key`` in LSB (cached): from the physical values of an imported batch, else
+        ``decode`` of the wire words ``cols``."""
+        if self.phys is not None:
+            return self._get(key, lambda: self._phys_lsb(phys_key, per_lsb, zero))
+        return self._get(key, lambda: decode(self.words[:, cols]))
+
     @property
     def gyro_lsb(self) -> np.ndarray:
-        if self.phys is not None:
-            return self._get("gyro_lsb", lambda: self._phys_lsb("gyro_dps", self.gyro_dps_per_lsb))
-        return self._get("gyro_lsb", lambda: adis.twos14(self.words[:, adis.W_GYRO]))
+        return self._lsb("gyro_lsb", "gyro_dps", self.gyro_dps_per_lsb, adis.twos14, adis.W_GYRO)
 
     @property
     def accel_lsb(self) -> np.ndarray:
-        if self.phys is not None:
-            return self._get("accel_lsb", lambda: self._phys_lsb("accel_g", adis.ACCEL_G_PER_LSB))
-        return self._get("accel_lsb", lambda: adis.twos14(self.words[:, adis.W_ACCEL]))
+        return self._lsb("accel_lsb", "accel_g", adis.ACCEL_G_PER_LSB, adis.twos14, adis.W_ACCEL)
 
     @property
     def mag_lsb(self) -> np.ndarray:
-        if self.phys is not None:
-            return self._get("mag_lsb", lambda: self._phys_lsb("mag_gauss", adis.MAG_GAUSS_PER_LSB))
-        return self._get("mag_lsb", lambda: adis.twos14(self.words[:, adis.W_MAG]))
+        return self._lsb("mag_lsb", "mag_gauss", adis.MAG_GAUSS_PER_LSB, adis.twos14, adis.W_MAG)
 
     @property
     def temp_lsb(self) -> np.ndarray:
-        if self.phys is not None:
-            return self._get("temp_lsb", lambda: self._phys_lsb("temp_c", adis.TEMP_C_PER_LSB, adis.TEMP_C_AT_ZERO))
-        return self._get("temp_lsb", lambda: adis.twos12(self.words[:, adis.W_TEMP]))
+        return self._lsb("temp_lsb", "temp_c", adis.TEMP_C_PER_LSB, adis.twos12, adis.W_TEMP, adis.TEMP_C_AT_ZERO)
 
     @property
     def supply_lsb(self) -> np.ndarray:
