@@ -84,30 +84,29 @@ class SampleBatch:
         x = np.nan_to_num((self.phys[key] - zero) / per_lsb, nan=0.0, posinf=0.0, neginf=0.0)
         return np.rint(np.clip(x, -(2.0 ** 31 - 1), 2.0 ** 31 - 1)).astype(np.int32)
 
+    def _lsb(self, key: str, phys_key: str, per_lsb: float, decode, zero: float = 0.0) -> np.ndarray:
+        """Channel ``key`` in LSB (cached): from the physical values of an imported batch (in the
+        default model's LSB units), else ``decode`` (the sensor's) of the burst words."""
+        if self.phys is not None:
+            return self._get(key, lambda: self._phys_lsb(phys_key, per_lsb, zero))
+        return self._get(key, lambda: decode(self.words))
+
     @property
     def gyro_lsb(self) -> np.ndarray:
-        if self.phys is not None:
-            return self._get("gyro_lsb", lambda: self._phys_lsb("gyro_dps", self.gyro_dps_per_lsb))
-        return self._get("gyro_lsb", lambda: self.sensor.gyro_lsb(self.words))
+        return self._lsb("gyro_lsb", "gyro_dps", self.gyro_dps_per_lsb, self._words_model.gyro_lsb)
 
     @property
     def accel_lsb(self) -> np.ndarray:
-        if self.phys is not None:
-            return self._get("accel_lsb", lambda: self._phys_lsb("accel_g", _LSB_UNITS.accel_g_per_lsb))
-        return self._get("accel_lsb", lambda: self.sensor.accel_lsb(self.words))
+        return self._lsb("accel_lsb", "accel_g", _LSB_UNITS.accel_g_per_lsb, self._words_model.accel_lsb)
 
     @property
     def mag_lsb(self) -> np.ndarray:
-        if self.phys is not None:
-            return self._get("mag_lsb", lambda: self._phys_lsb("mag_gauss", _LSB_UNITS.mag_gauss_per_lsb))
-        return self._get("mag_lsb", lambda: self.sensor.mag_lsb(self.words))
+        return self._lsb("mag_lsb", "mag_gauss", _LSB_UNITS.mag_gauss_per_lsb, self._words_model.mag_lsb)
 
     @property
     def temp_lsb(self) -> np.ndarray:
-        if self.phys is not None:
-            return self._get("temp_lsb", lambda: self._phys_lsb("temp_c", _LSB_UNITS.temp_c_per_lsb,
-                                                                 _LSB_UNITS.temp_c_at_zero))
-        return self._get("temp_lsb", lambda: self.sensor.temp_lsb(self.words))
+        return self._lsb("temp_lsb", "temp_c", _LSB_UNITS.temp_c_per_lsb, self._words_model.temp_lsb,
+                         _LSB_UNITS.temp_c_at_zero)
 
     @property
     def supply_lsb(self) -> np.ndarray:

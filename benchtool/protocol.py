@@ -18,7 +18,7 @@ from __future__ import annotations
 import binascii
 import os
 import struct
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -410,22 +410,32 @@ class Gap:
 
 
 @dataclass
-class DecodeStats:
+class FrameCounts:
+    """The counts a link reports (:class:`benchtool.sources.base.LinkStats`) and the decoder keeps."""
+
     frames: int = 0
+    info_frames: int = 0
     crc_errors: int = 0
+    dropped: int = 0
+    stale: int = 0
+    alarm: int = 0
+    saturated: int = 0
+
+    def frame_counts(self) -> dict:
+        """These counts as keyword arguments (of a :class:`FrameCounts` subclass)."""
+        return {f.name: getattr(self, f.name) for f in fields(FrameCounts)}
+
+
+@dataclass
+class DecodeStats(FrameCounts):
     crc_error_offsets: list = field(default_factory=list)
     truncated: int = 0
     malformed: int = 0
     other_frames: int = 0
+    gaps: list = field(default_factory=list)
     skipped_bytes: int = 0
     bytes_in: int = 0
-    dropped: int = 0
     duplicates: int = 0
-    gaps: list = field(default_factory=list)
-    stale: int = 0
-    alarm: int = 0
-    saturated: int = 0
-    info_frames: int = 0
 
     def missing_seqs(self) -> list[int]:
         return [(g.first_missing_seq + k) & 0xFFFF for g in self.gaps for k in range(g.count)]

@@ -48,19 +48,18 @@ STATUS_ERROR = "error"  # the capture could not be written
 
 
 @dataclass
-class LinkStats:
-    """A snapshot of the link (cumulative since start)."""
-
+class _Link:
     port: str
     status: str
+
+
+@dataclass
+class LinkStats(protocol.FrameCounts, _Link):
+    """A snapshot of the link (cumulative since start): port and status, the decoder's counts
+    (:class:`protocol.FrameCounts`: frames, info_frames, crc_errors, dropped, stale, alarm, saturated)
+    and the link's own figures."""
+
     bytes: int = 0
-    frames: int = 0
-    info_frames: int = 0
-    crc_errors: int = 0
-    dropped: int = 0
-    stale: int = 0
-    alarm: int = 0
-    saturated: int = 0
     rate_hz: float | None = None  # recent sample rate from t_us (dropped samples counted), ~1 s window
     elapsed_s: float = 0.0  # since the port was opened
     idle_s: float = 0.0  # since the last byte (or since opening, before the first)
@@ -397,9 +396,8 @@ class ReaderSource:
         with self._lock:
             status = self.status
         return LinkStats(
-            port=self.port, status=status, bytes=self.bytes_read, frames=st.frames, info_frames=st.info_frames,
-            crc_errors=st.crc_errors, dropped=st.dropped, stale=st.stale, alarm=st.alarm,
-            saturated=st.saturated, rate_hz=self._rate_hz, elapsed_s=now - self._t_open,
+            port=self.port, status=status, bytes=self.bytes_read, **st.frame_counts(), rate_hz=self._rate_hz,
+            elapsed_s=now - self._t_open,
             idle_s=now - (self._last_byte if self._last_byte is not None else self._t_open),
             message=self.message)
 
