@@ -414,12 +414,17 @@ class FrameCounts:
     """The counts a link reports (:class:`benchtool.sources.base.LinkStats`) and the decoder keeps."""
 
     frames: int = 0
+    """sample frames decoded"""
     info_frames: int = 0
     crc_errors: int = 0
+    """sync words whose complete frame failed its CRC"""
     dropped: int = 0
+    """samples missing by sequence number"""
     stale: int = 0
+    """samples with a word's new-data flag clear"""
     alarm: int = 0
     saturated: int = 0
+    """samples where a gyro axis reaches the range"""
 
     def frame_counts(self) -> dict:
         """These counts as keyword arguments (of a :class:`FrameCounts` subclass)."""

@@ -57,26 +57,20 @@ ND_BIT = 0x8000  # new data
 EA_BIT = 0x4000  # error/alarm
 
 # Register addresses (lower byte of each 16-bit register).
-REG_SUPPLY_OUT = 0x02
-REG_SMPL_PRD = 0x36
-REG_SENS_AVG = 0x38
-REG_MSC_CTRL = 0x34
-REG_PROD_ID = 0x56
+REGISTERS = {"SUPPLY_OUT": 0x02, "SMPL_PRD": 0x36, "SENS_AVG": 0x38, "MSC_CTRL": 0x34, "PROD_ID": 0x56}
+REG_SUPPLY_OUT, REG_SMPL_PRD, REG_SENS_AVG, REG_MSC_CTRL, REG_PROD_ID = REGISTERS.values()
 
 # PROD_ID reads 0x4015 (16405 decimal). The datasheet prints 0x4105, a typo: accept 0x4015 only,
 # warn on anything else.
 PROD_ID = 0x4015
 PROD_ID_DATASHEET_TYPO = 0x4105
 
-# Scales.
+# Scales (and the accelerometer's range; TEMP_OUT reads 0 at 25 °C).
 GYRO_DPS_PER_LSB = {300: 0.05, 150: 0.025, 75: 0.0125}
-ACCEL_G_PER_LSB = 0.00333
+ACCEL_G_PER_LSB, ACCEL_RANGE_G = 0.00333, 18.0
 MAG_GAUSS_PER_LSB = 0.0005
-TEMP_C_PER_LSB = 0.14
-TEMP_C_AT_ZERO = 25.0
-SUPPLY_V_PER_LSB = 0.002418
-AUX_V_PER_LSB = 0.000806
-ACCEL_RANGE_G = 18.0
+TEMP_C_PER_LSB, TEMP_C_AT_ZERO = 0.14, 25.0
+SUPPLY_V_PER_LSB, AUX_V_PER_LSB = 0.002418, 0.000806
 
 # SENS_AVG bits [10:8] select the gyro range.
 _SENS_AVG_RANGE = {0b100: 300, 0b010: 150, 0b001: 75}
@@ -86,14 +80,11 @@ _SENS_AVG_RANGE = {0b100: 300, 0b010: 150, 0b001: 75}
 TIME_BASE_S = (0.61035e-3, 18.921e-3)
 INTERNAL_RATE_HZ = 1.0 / TIME_BASE_S[0]  # 1638.4 Hz
 
-# Noise and error figures (typical).
-ARW_DEG_PER_SQRT_HR = 2.0
-BIAS_STABILITY_DPS = 0.007
-OUTPUT_NOISE_DPS_RMS = 0.9
-BIAS_TEMPCO_DPS_PER_C = 0.01
-G_SENSITIVITY_DPS_PER_G = 0.05
-ACCEL_NOISE_G_RMS = 0.009
-MAG_NOISE_GAUSS_RMS = 0.00125
+# Noise and error figures (typical): the gyro's angle random walk, in-run bias stability and output
+# noise; its bias tempco and g-sensitivity; the accelerometer's and the magnetometer's output noise.
+ARW_DEG_PER_SQRT_HR, BIAS_STABILITY_DPS, OUTPUT_NOISE_DPS_RMS = 2.0, 0.007, 0.9
+BIAS_TEMPCO_DPS_PER_C, G_SENSITIVITY_DPS_PER_G = 0.01, 0.05
+ACCEL_NOISE_G_RMS, MAG_NOISE_GAUSS_RMS = 0.009, 0.00125
 
 # Alignment (datasheet Rev. B, typical). Axis-to-axis: the non-orthogonality inside one triad;
 # axis-to-frame (package): each triad's axes against the package's. What a calibration against the
@@ -132,8 +123,7 @@ SENSOR = SensorModel(
     temp_c_per_lsb=TEMP_C_PER_LSB, temp_c_at_zero=TEMP_C_AT_ZERO,
     supply_v_per_lsb=SUPPLY_V_PER_LSB, aux_v_per_lsb=AUX_V_PER_LSB,
     time_base_s=TIME_BASE_S, default_smpl_prd=0x0001, default_sens_avg=0x0402, default_msc_ctrl=0x0006,
-    registers={"SUPPLY_OUT": REG_SUPPLY_OUT, "SMPL_PRD": REG_SMPL_PRD, "SENS_AVG": REG_SENS_AVG,
-               "MSC_CTRL": REG_MSC_CTRL, "PROD_ID": REG_PROD_ID},
+    registers=REGISTERS,
     offset_registers=OFFSET_REGISTERS, gyro_off_bits=GYRO_OFF_BITS, accl_off_bits=ACCL_OFF_BITS,
     magn_hif_bits=MAGN_HIF_BITS, gyro_off_fraction_of_lsb=0.25,
     arw_deg_per_sqrt_hr=ARW_DEG_PER_SQRT_HR, bias_stability_dps=BIAS_STABILITY_DPS,
@@ -172,25 +162,6 @@ def gyro_off_dps_per_lsb(range_dps: int = 300) -> float:
 
 
 def twos14(words: np.ndarray) -> np.ndarray:
-    """Signed value of the 14-bit two's complement field in bits [13:0]."""
+    """Signed value of the 14-bit two's complement field in bits [13:0] (gyro, accelerometer,
+    magnetometer); TEMP_OUT's is 12 bits (:func:`benchtool.sensors.model.signed_field`)."""
     return _m.signed_field(words, 14)
-
-
-def twos12(words: np.ndarray) -> np.ndarray:
-    return _m.signed_field(words, 12)
-
-
-def unsigned14(words: np.ndarray) -> np.ndarray:
-    return _m.unsigned_field(words, 14)
-
-
-def unsigned12(words: np.ndarray) -> np.ndarray:
-    return _m.unsigned_field(words, 12)
-
-
-def encode_signed14(values_lsb: np.ndarray) -> np.ndarray:
-    return _m.encode_signed(values_lsb, 14)
-
-
-def encode_signed12(values_lsb: np.ndarray) -> np.ndarray:
-    return _m.encode_signed(values_lsb, 12)
