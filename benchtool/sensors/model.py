@@ -198,6 +198,11 @@ class SensorModel:
         return (self.product_id, *self.product_id_aliases)
 
     @property
+    def burst_trigger(self) -> bytes:
+        """The burst command as the bytes sent on MOSI (the ADIS16405's ``3E 00``)."""
+        return bytes((self.burst_command >> 8, self.burst_command & 0xFF))
+
+    @property
     def internal_rate_hz(self) -> float:
         return 1.0 / self.time_base_s[0]
 

@@ -142,7 +142,7 @@ DUT_OFF, DUT_3V3, DUT_5V = 0, 1, 2  # PinFunctions.h DutVoltage
 
 STREAM_EP = 0x81  # main.h ADI_STREAMING_ENDPOINT
 BURST_BYTES = 2 + 2 * BRIDGE_WORDS  # 26: the trigger word's readback, then 12 words (FX3Burst.vb)
-BURST_TRIGGER = bytes((sensors.default().burst_command >> 8, sensors.default().burst_command & 0xFF))  # 3E 00
+BURST_TRIGGER = sensors.default().burst_trigger  # 3E 00 on MOSI (a source's own: its model's)
 BURST_COUNT_FOREVER = 0xFFFFFFFF  # ~60 days at 819.2 SPS: the firmware counts buffers in a u32
 DEFAULT_DIO1_GPIO = 5  # main.c pin map of the ADI iSensor FX3 board (the Cypress kit uses 4)
 SCLK_HZ = sensors.default().spi_sclk_hz  # ADIS16405 burst mode limit, 1 MHz
@@ -616,7 +616,7 @@ class FX3Source(FramingSource):
         if self.register_deltas:
             self.offset_registers = self.apply_register_deltas(board, self.register_deltas)
         self._lookahead.clear()
-        board.start_burst()
+        board.start_burst(trigger=model.burst_trigger)
 
     def apply_register_deltas(self, board: "FX3Board", deltas: dict) -> dict:
         """Add signed counts to the ADIS16405's offset registers (``benchtool device write-offsets``):
@@ -707,7 +707,7 @@ class FX3Source(FramingSource):
                 self._note(f"{self._where()}: {len(self._buf)} bytes of an incomplete burst lost in the stall")
                 self._stream_bytes -= len(self._buf)
                 self._buf.clear()
-            self.board.start_burst()
+            self.board.start_burst(trigger=self.device_info.sensor.burst_trigger)
         except usb.core.USBError as e2:
             if _is(e2, _ERR_NODEV):
                 raise self._gone(e2) from e2

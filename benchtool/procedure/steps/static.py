@@ -10,7 +10,6 @@ import os
 import numpy as np
 
 from ... import BenchtoolError
-from ...sensors import adis16405 as adis
 from .. import analysis as an
 from ..measure import Limit, Measurement, first_failure
 from .still import StillStep
@@ -286,7 +285,7 @@ class _StaticAccum:
             t0 = int(t[-1])
             k = np.floor(t * 1e-6).astype(np.int64)
             nb = int(k[-1]) + 1
-            T = adis.TEMP_C_AT_ZERO + y * adis.TEMP_C_PER_LSB
+            T = sp.sensor.temp_c(y)
             if nb > sums.shape[0]:  # the times only grow: at most one new bin per second of data
                 sums = np.concatenate([sums, np.zeros(nb - sums.shape[0])])
                 cnts = np.concatenate([cnts, np.zeros(nb - cnts.shape[0], np.int64)])
@@ -296,7 +295,7 @@ class _StaticAccum:
         ok = cnts > 0
         tb = np.arange(sums.shape[0])[ok] + 0.5
         Tb = sums[ok] / cnts[ok]
-        conv = (lambda v: adis.TEMP_C_AT_ZERO + v * adis.TEMP_C_PER_LSB)  # noqa: E731
+        conv = sp.sensor.temp_c  # TEMP_OUT counts -> °C, the spilled words' model's
         return float(conv(lo)), float(conv(hi)), float(conv(s1 / n)), tb, Tb
 
     def close(self) -> None:
