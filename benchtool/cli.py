@@ -53,7 +53,10 @@ def _add_fit_options(p: argparse.ArgumentParser) -> None:
                         "give your IMU's datasheet figure here). Recorded in the profile")
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The command-line parser; with ``command`` (the subcommand about to be parsed) the export and
+    thermal subcommands' own arguments are set up only when needed (their modules load the fit
+    stack: 0.15-0.2 s of every other command's start-up)."""
     ap = argparse.ArgumentParser(prog="benchtool", description="Bench calibration of MEMS gyroscopes without a rate table.")
     ap.add_argument("--version", action="version", version=f"benchtool {__version__}")
     sub = ap.add_subparsers(dest="command", metavar="COMMAND")
@@ -180,11 +183,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("capture", metavar="CAPTURE", help="session directory or bare byte dump (its static part is used)")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
     p.add_argument("--kalibr", metavar="FILE", default=None, help="also write the Kalibr/VIO IMU noise block (YAML) to FILE")
-    _add_export(ps["export"])
+    if command in (None, "export"):
+        _add_export(ps["export"])
     _add_device(ps["device"])
-    from .thermal import add_cli_arguments
+    if command in (None, "thermal"):
+        from .thermal import add_cli_arguments
 
-    add_cli_arguments(ps["thermal"])
+        add_cli_arguments(ps["thermal"])
     return ap
 
 
@@ -243,8 +248,9 @@ def _os_error_line(e: OSError) -> str:
 def main(argv: list[str] | None = None) -> int:
     """Run one subcommand. Every error is one line on stderr (exit 2): a BenchtoolError, any OSError
     (disk full, permission, read-only filesystem, ...), stdout on a full device or a closed pipe."""
-    ap = build_parser()
-    args = ap.parse_args(argv)
+    av = sys.argv[1:] if argv is None else list(argv)
+    ap = build_parser(av[0] if av and av[0] in COMMANDS else None)
+    args = ap.parse_args(av)
     mod, fn, _ = COMMANDS[args.command]
     name = f"benchtool {args.command}"
     try:

@@ -187,3 +187,60 @@ def test_noise_procedure_offers_long_runs_after_the_warmup():
     assert durations == {"1h": 3600.0, "3h": 10800.0, "overnight": 57600.0}
     with pytest.raises(Exception, match="offered: 1h, 3h, overnight"):
         procedure_for(ap.parse_args(base + ["--run", "5h"]))
+
+
+@pytest.fixture
+def narrow_phase(monkeypatch):
+    """The phase file as int16 (the running sum modulo 2^16) with the exact phase every 32
+    samples: a short capture then wraps thousands of times, small factors take the wrapped
+    differences and large ones the restored exact phase (the int32 file's branches, at scale)."""
+    monkeypatch.setattr(noise.streamed, "PHASE_DTYPE", np.int16)
+    monkeypatch.setattr(noise.streamed, "PHASE_CK", 32)
+
+
+def test_streamed_noise_through_a_wrapping_phase_equals_in_memory(session_dir, small_chunks, narrow_phase):
+    mem, st = _in_memory(session_dir), _streamed(session_dir)
+    k1, k2 = mem.pop("kalibr"), st.pop("kalibr")
+    for key, v in k1.items():
+        assert k2[key] == pytest.approx(v, rel=1e-9) if isinstance(v, float) else k2[key] == v
+    assert json.dumps(st, sort_keys=True) == json.dumps(mem, sort_keys=True)
+
+
+def test_wrapped_phase_gives_the_exact_sums(session_dir, small_chunks, monkeypatch):
+    """The ADEV of one axis from an int16 phase (wrapped differences, block sums restored from
+    the checkpoints) and with the large factors forced onto the restored exact phase equals the
+    int32 one bit for bit; the phase restores exactly and the bound holds."""
+    cap = capture.open_capture(session_dir)
+    sp, _ = noise.spill_capture(cap)
+    bound = noise.streamed._Phase.d2_bound
+    with sp:
+        i0, i1, _, _ = noise.static_range(cap, sp)
+        ms = noise.octave_m(i1 - i0 + 1)
+        out = {}
+        for case, dt, ck in (("int32", np.int32, 1 << 15), ("int16", np.int16, 32), ("forced", np.int16, 32)):
+            monkeypatch.setattr(noise.streamed, "PHASE_DTYPE", dt)
+            monkeypatch.setattr(noise.streamed, "PHASE_CK", ck)
+            if case == "forced":  # factors from 64 on: as if their bound reached the wrap limit
+                monkeypatch.setattr(noise.streamed._Phase, "d2_bound",
+                                    lambda self, m: self.lim if m >= 64 else bound(self, m))
+            for k in ("gx", "az"):
+                ph = noise.streamed._Phase(sp, k, i0, i1 - i0)
+                try:
+                    ad = noise.streamed._allan_streamed(ph, 1 / 819.2, ms, 1.0)
+                    if case != "forced":
+                        x = ph.exact(0, ph.read(0, np.empty(ph.n + 1, ph.dt)))
+                        y = sp.read(k, i0, i1).astype(np.int64)
+                        assert np.array_equal(x, np.concatenate(([0], np.cumsum(y))))
+                        for m in ms.tolist():
+                            d = x[2 * m:] - 2 * x[m:-m] + x[: x.shape[0] - 2 * m]
+                            assert np.abs(d).max() <= ph.d2_bound(m) < ph.lim
+                        if dt is np.int16:
+                            assert int(np.abs(x).max()) > ph.lim  # it did wrap
+                finally:
+                    ph.close()
+                out[case, k] = ad
+        for k in ("gx", "az"):
+            a = out["int32", k]
+            for case in ("int16", "forced"):
+                b = out[case, k]
+                assert np.array_equal(a.dev, b.dev) and np.array_equal(a.alpha, b.alpha) and np.array_equal(a.lo, b.lo)

@@ -24,17 +24,22 @@ from .spill import SPILL_CHUNK, Spill, _part_checks, _spill_hist, spill_capture,
 # file per channel: gyro and accel LSB as int16, temperature int16, flags, timestamp steps int32),
 # then computes everything from those files with a fixed amount of memory:
 #
-# - the phase is the running sum of the integer LSB (int64), exact in float64 (|x| < 2^53), written
-#   once per axis to a temporary file (:class:`_Phase`), and the second differences
-#   x[i+2m] - 2x[i+m] + x[i] are then exact integers (the mean removal of the in-memory path
-#   cancels out of them exactly), read from that file at the three offsets i, i+m, i+2m in
-#   chunks, so the overlapping ADEV at every tau is the in-memory one's (to rounding);
+# - the phase is the running sum of the integer LSB, kept per axis in a temporary file as int32
+#   modulo 2^32 (:class:`_Phase`) with its exact int64 value every 2^15 samples; the second
+#   differences x[i+2m] - 2x[i+m] + x[i] are exact integers (the mean removal of the in-memory
+#   path cancels out of them exactly), taken in int32 from that file at the three offsets i, i+m,
+#   i+2m in chunks: exact wherever they are below 2^31 in magnitude, which a bound from the
+#   samples' range and the checkpoints guarantees per factor (else that factor is taken from the
+#   restored int64 phase); so the overlapping ADEV at every tau is the in-memory one's (to
+#   rounding), at half the bytes of a float64 phase;
 # - the noise type per tau (lag-1 autocorrelation of the block means) from exact running sums
 #   (:class:`_Lag1`) where there are too many block means to hold, else from the block means
 #   themselves with the same functions as in memory;
 # - mean and sigma from integer sums; tau0 from an exact histogram of the timestamp steps.
 
 SPILL_NEAR = 1 << 17  # offsets up to 2 x this come from one read of the base window
+PHASE_DTYPE = np.int32  # the phase file's integers: the running sum modulo 2^32
+PHASE_CK = 1 << 15  # the exact phase kept every this many samples (restores any wrapped value)
 Z_HOLD_MAX = 1 << 16  # block means held (and identified as in memory) up to this many
 
 
@@ -116,50 +121,131 @@ class _Lag1:
 
 class _Phase:
     """The phase (running sum) of channel ``k`` of a spill's samples ``i0..i0+n``: ``x[j]`` for
-    ``j = 0..n`` (``x[0] = 0``), exact integers (an int64 running sum) held as float64 in a
-    temporary file, written in one pass over the spill and then read at any offset (the far
-    offsets of the ADEV pass) without summing again. The same pass gives the sample sums for the
-    mean and sigma (``s1``, ``s2``: exact integers)."""
+    ``j = 0..n`` (``x[0] = 0``), exact integers, in a temporary file as :data:`PHASE_DTYPE`
+    (int32: the running sum modulo 2^32, half the bytes of float64 to write, read and stream
+    through the cache), with the exact int64 value every :data:`PHASE_CK` samples
+    (``ck``) to restore any value from its wrapped one. Written in one pass over the spill, which
+    also gives the sums for the mean and sigma (``s1``, ``s2``: exact integers) and the range of
+    the samples (``ymin``, ``ymax``) that bounds every difference the ADEV passes take.
+
+    Differences of wrapped values taken in the same integer type are the true differences
+    modulo 2^32: exact wherever the true difference is below 2^31 in magnitude, which
+    :meth:`d2_bound` guarantees for a factor's second differences (else the pass restores the
+    exact values with :meth:`exact` for that factor)."""
 
     def __init__(self, spill: Spill, k: str, i0: int, n: int) -> None:
         import tempfile
 
         self.n = int(n)
+        self.dt = np.dtype(PHASE_DTYPE)
+        self.lim = 1 << (8 * self.dt.itemsize - 1)  # |true difference| below this: exact
+        self.K = K = int(PHASE_CK)
         self.file = tempfile.TemporaryFile(dir=spill.tmpdir)
-        self.file.write(np.zeros(1).tobytes())
-        run = s1 = s2 = 0
-        for _, y in spill.iter_chunks(k, int(i0), int(i0) + self.n):
-            c = np.cumsum(y, dtype=np.int64)
+        self.file.write(np.zeros(1, self.dt).tobytes())
+        C = SPILL_CHUNK
+        c64, cw, yf = np.empty(C, np.int64), np.empty(C, self.dt), np.empty(C)
+        ck = [np.zeros(1, np.int64)]
+        run = s2 = 0
+        lo, hi = 0, 0
+        r = 0  # samples done: this chunk's phase values are x[r + 1 .. r + L]
+        for _, y in spill.iter_chunks(k, int(i0), int(i0) + self.n, C):
+            L = y.shape[0]
+            c = c64[:L]
+            np.cumsum(y, dtype=np.int64, out=c)
             c += run
+            ck.append(c[(-(r + 1)) % K::K].copy())  # x at the multiples of K in this chunk
+            w = cw[:L]
+            np.copyto(w, c, casting="unsafe")  # modulo 2^bits
+            self.file.write(w)
+            f = yf[:L]
+            f[:] = y
+            s2 += int(_dot(f, f))  # exact: a chunk's sum of squares is below 2^53
+            ylo, yhi = int(y.min()), int(y.max())
+            lo, hi = (ylo, yhi) if r == 0 else (min(lo, ylo), max(hi, yhi))
             run = int(c[-1])
-            y64 = y.astype(np.int64)
-            s1 += int(y64.sum())
-            s2 += int(np.dot(y64, y64))
-            self.file.write(c.astype(np.float64))
+            r += L
         self.file.flush()
-        self.s1, self.s2 = s1, s2
+        self.s1, self.s2 = run, s2
+        self.ck = np.concatenate(ck)
+        self.ymin, self.ymax = lo, hi
+        self.amax = max(abs(lo), abs(hi))
+        if (K - 1) * self.amax >= self.lim:  # a phase value restored from the checkpoint before it
+            raise RuntimeError(f"phase checkpoints every {K} samples are too far apart for {self.dt}")
+        self._xs = None
 
-    def read(self, j0: int, j1: int) -> np.ndarray:
-        j0, j1 = max(0, int(j0)), min(int(j1), self.n + 1)
-        if j1 <= j0:
-            return np.zeros(0)
-        return np.frombuffer(os.pread(self.file.fileno(), (j1 - j0) * 8, j0 * 8), dtype=np.float64)
+    def read(self, j0: int, out: np.ndarray) -> np.ndarray:
+        """Wrapped ``x[j0 : j0 + len(out)]`` (clipped to the phase) read into ``out``: the filled part."""
+        j0 = int(j0)
+        cnt = min(out.shape[0], self.n + 1 - j0)
+        if cnt <= 0 or j0 < 0:
+            return out[:0]
+        v = out[:cnt]
+        size = self.dt.itemsize
+        mv = memoryview(v).cast("B")
+        got = 0
+        while got < cnt * size:  # pread: no shared file position, so the axes can run in threads
+            k = os.preadv(self.file.fileno(), [mv[got:]], j0 * size + got)
+            if k <= 0:
+                raise OSError("short read of a temporary phase file")
+            got += k
+        return v
+
+    def exact_at(self, j: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """The exact (int64) phase at positions ``j`` from its wrapped values ``v`` there."""
+        base = self.ck[np.asarray(j, np.int64) // self.K]
+        return base + (v - base.astype(self.dt)).astype(np.int64)
+
+    def exact(self, j0: int, v: np.ndarray) -> np.ndarray:
+        """The exact (int64) phase ``x[j0 : j0 + len(v)]`` from its wrapped values ``v``."""
+        return self.exact_at(np.arange(int(j0), int(j0) + v.shape[0], dtype=np.int64), v)
+
+    def d2_bound(self, m: int) -> int:
+        """An upper bound of ``|x[j + 2m] - 2 x[j + m] + x[j]|`` over all ``j`` (exact integers).
+
+        At once ``m (ymax - ymin)``; where that is not below the wrap limit, from the
+        checkpoints: with ``c`` the middle of the samples' range and ``R`` the largest
+        ``|y - c|``, the second difference of ``x'[j] = x[j] - c j`` is the same, and
+        ``S[j] = x'[j + m] - x'[j]`` lies within ``2 K R`` of a difference of checkpoints
+        ``q = m // K`` or ``q + 1`` apart, so ``|d| <= max S - min S`` is bounded by the range of
+        those differences plus ``4 K R``."""
+        m = int(m)
+        simple = m * (self.ymax - self.ymin)
+        if simple < self.lim:
+            return simple
+        K = self.K
+        c = (self.ymin + self.ymax) // 2
+        R = max(self.ymax - c, c - self.ymin)
+        if self._xs is None:
+            self._xs = self.ck - c * K * np.arange(self.ck.shape[0], dtype=np.int64)
+        xs = self._xs
+        lo = hi = None
+        for q in (m // K, m // K + 1):
+            if q >= xs.shape[0]:
+                continue
+            d = xs[q:] - xs[:xs.shape[0] - q]
+            dl, dh = int(d.min()), int(d.max())
+            lo, hi = (dl, dh) if lo is None else (min(lo, dl), max(hi, dh))
+        if lo is None:
+            return simple
+        return min(simple, hi - lo + 4 * K * R)
 
     def close(self) -> None:
         self.file.close()
 
 
-class _Cursor:
-    """Reads a :class:`_Phase` sequentially from ``start``: each ``take(count)`` returns the next
-    ``count`` phase values (fewer at the end)."""
-
-    def __init__(self, ph: "_Phase", start: int) -> None:
-        self.ph, self.pos = ph, int(start)
-
-    def take(self, count: int) -> np.ndarray:
-        out = self.ph.read(self.pos, self.pos + int(count))
-        self.pos += int(count)
-        return out
+def _block_sums(ph: _Phase, a: int, base: np.ndarray, L: int, m: int, carry, exact: bool):
+    """The sums of the samples over the blocks of ``m`` that end at the multiples of ``m`` inside
+    ``x[a .. a + L)`` (``base`` holds the wrapped ``x[a ..]``), as float64, and the new carry (the
+    phase at the last multiple). ``exact``: from the restored exact phase (blocks whose sum may
+    reach the wrap limit), else by wrapped differences. ``(None, carry)`` when there is none."""
+    first = -(-a // m) * m
+    if first >= a + L:
+        return None, carry
+    v = base[first - a: L: m]
+    if exact:
+        v = ph.exact_at(np.arange(first, a + L, m, dtype=np.int64), v)
+    z = np.diff(v) if carry is None else np.diff(np.concatenate(([carry], v)))
+    return z.astype(np.float64), v[-1]
 
 
 def _lag_pass(ph: _Phase, ms: list, carry_levels: int) -> list:
@@ -167,16 +253,14 @@ def _lag_pass(ph: _Phase, ms: list, carry_levels: int) -> list:
     in ``ms``, from one sequential read of the phase."""
     lags = [_Lag1(carry_levels) for _ in ms]
     carry = [None] * len(ms)
+    exact = [m * ph.amax >= ph.lim for m in ms]
     C = SPILL_CHUNK
-    cur = _Cursor(ph, 0)
+    buf = np.empty(C, ph.dt)
     for a in range(0, ph.n + 1, C):
-        base = cur.take(C)
+        base = ph.read(a, buf)
         for i, m in enumerate(ms):
-            first = -(-a // m) * m
-            if first < a + base.shape[0]:
-                v = base[first - a::m]
-                z = np.diff(v) if carry[i] is None else np.diff(np.concatenate(([carry[i]], v)))
-                carry[i] = float(v[-1])
+            z, carry[i] = _block_sums(ph, a, base, base.shape[0], m, carry[i], exact[i])
+            if z is not None:
                 lags[i].add(z)
     return lags
 
@@ -198,7 +282,7 @@ def _allan_streamed(ph: _Phase, tau0_s: float, ms, scale: float, ci: float = ONE
     K = ms.shape[0]
     nterm = np.maximum(n_phase - 2 * ms, 0)
     hold = [(n // int(m) + 1) <= Z_HOLD_MAX for m in ms.tolist()]
-    sums, xs, lag = _d2_pass(ph, ms, nterm, hold)
+    sums, zs, lag = _d2_pass(ph, ms, nterm, hold)
     more = [i for i in range(K) if lag[i] is not None and lag[i].alpha() is _Lag1.MORE]
     if more:
         for i, lg in zip(more, _lag_pass(ph, [int(ms[i]) for i in more], 3)):
@@ -210,7 +294,7 @@ def _allan_streamed(ph: _Phase, tau0_s: float, ms, scale: float, ci: float = ONE
         k = int(nterm[i])
         dev[i] = math.sqrt(sums[i] / (2.0 * k)) / m * scale if k else np.nan
         if hold[i]:
-            z = np.diff(np.concatenate(xs[i])) / m * scale
+            z = (np.concatenate(zs[i]) if zs[i] else np.zeros(0)) / m * scale
             a = noise_id_lag1(z, "rate")
             nz = z.shape[0]
         else:
@@ -223,29 +307,41 @@ def _allan_streamed(ph: _Phase, tau0_s: float, ms, scale: float, ci: float = ONE
 
 def _d2_pass(ph: _Phase, ms: np.ndarray, nterm: np.ndarray, hold: list) -> tuple:
     """The one pass of :func:`_allan_streamed` over the phase: per factor, the sum of squared
-    second differences, the phase at multiples of m (``hold``: held) or the running lag-1 sums of
-    the block means (:class:`_Lag1`, one level). Returns ``(sums, held phases, lag sums)``."""
+    second differences, the block sums of the samples at that factor (``hold``: held) or the
+    running lag-1 sums of them (:class:`_Lag1`, one level). Returns ``(sums, held block sums,
+    lag sums)``.
+
+    The second differences are taken in the phase's wrapped integers (exact: :meth:`_Phase.d2_bound`
+    below the wrap limit), then squared and summed in float64 by short BLAS dots; a factor whose
+    bound reaches the limit takes them from the restored exact phase instead (same integers,
+    same blocks: the same sum, slower)."""
     n_phase = ph.n + 1
     K = ms.shape[0]
-    sums = np.zeros(K)
-    xs = [[] for _ in range(K)]  # phase at multiples of m (held)
-    lag = [None if hold[i] else _Lag1(1) for i in range(K)]
-    carry = [None] * K  # last phase value at a multiple of m (streamed)
-    near = max([int(2 * m) for m in ms.tolist() if 2 * m <= 2 * SPILL_NEAR], default=0)
-    far = sorted({int(o) for m in ms.tolist() for o in (m, 2 * m) if o > near})
-    C = SPILL_CHUNK
-    buf = np.empty(BLOCK)
     mlist = ms.tolist()
+    sums = np.zeros(K)
+    zs = [[] for _ in range(K)]  # block sums (held)
+    lag = [None if hold[i] else _Lag1(1) for i in range(K)]
+    carry = [None] * K  # last phase value at a multiple of m
+    fast = [ph.d2_bound(m) < ph.lim for m in mlist]
+    exact_z = [m * ph.amax >= ph.lim for m in mlist]
+    near = max([int(2 * m) for m in mlist if 2 * m <= 2 * SPILL_NEAR], default=0)
+    far = sorted({int(o) for m in mlist for o in (m, 2 * m) if o > near and o < n_phase})
+    C = SPILL_CHUNK
+    dt = ph.dt
+    base_buf = np.empty(C + near, dt)
+    far_buf = {o: np.empty(C, dt) for o in far}
+    buf = np.empty(BLOCK, dt)
+    fbuf = np.empty(BLOCK)
     small_m = min(BLOCK // 8, near // 2)  # factors whose second differences come from D (below)
-    dbuf = np.empty(BLOCK + small_m)
-    base_cur = _Cursor(ph, 0)
-    base = base_cur.take(C + near)
-    far_cur = {o: _Cursor(ph, o) for o in far if o < n_phase}
+    dbuf = np.empty(BLOCK + small_m, dt)
+    base = ph.read(0, base_buf)
     for a in range(0, n_phase, C):
         L = min(C, n_phase - a)
         if a:
-            base = np.concatenate((base[C:], base_cur.take(C)))
-        cache = {o: far_cur[o].take(C) for o in far if a + o < n_phase}
+            kept = max(0, base.shape[0] - C)
+            base_buf[:kept] = base[C:]
+            base = base_buf[:kept + ph.read(a + kept, base_buf[kept:]).shape[0]]
+        cache = {o: ph.read(a + o, far_buf[o]) for o in far if a + o < n_phase}
 
         def src(o: int) -> np.ndarray:
             return base[o:] if o <= near else cache[o]
@@ -255,7 +351,7 @@ def _d2_pass(ph: _Phase, ms: np.ndarray, nterm: np.ndarray, hold: list) -> tuple
         for p in range(0, max(cnts, default=0), BLOCK):
             for i, m in enumerate(mlist):
                 q = min(cnts[i], p + BLOCK)
-                if q <= p:
+                if q <= p or not fast[i]:
                     continue
                 bb = buf[: q - p]
                 if m <= small_m:
@@ -268,19 +364,26 @@ def _d2_pass(ph: _Phase, ms: np.ndarray, nterm: np.ndarray, hold: list) -> tuple
                     np.subtract(x2[p:q], x1[p:q], out=bb)
                     bb -= x1[p:q]
                     bb += base[p:q]
-                sums[i] += _dot(bb, bb)
+                f = fbuf[: q - p]
+                f[:] = bb
+                sums[i] += _dot(f, f)
         for i, m in enumerate(mlist):
-            # the phase at multiples of m inside this chunk: block means for the noise type
-            first = -(-a // m) * m
-            if first < a + L:
-                v = base[first - a: L: m]
+            if not fast[i] and cnts[i] > 0:
+                c = cnts[i]
+                x0 = ph.exact(a, base[:c])
+                x1 = ph.exact(a + m, src(m)[:c])
+                x2 = ph.exact(a + 2 * m, src(2 * m)[:c])
+                d = (x2 - x1 - x1 + x0).astype(np.float64)
+                for p in range(0, c, BLOCK):
+                    sums[i] += _dot(d[p:p + BLOCK], d[p:p + BLOCK])
+            # the block sums at this factor inside this chunk, for the noise type
+            z, carry[i] = _block_sums(ph, a, base, L, m, carry[i], exact_z[i])
+            if z is not None:
                 if hold[i]:
-                    xs[i].append(v.copy())
+                    zs[i].append(z)
                 else:
-                    z = np.diff(v) if carry[i] is None else np.diff(np.concatenate(([carry[i]], v)))
-                    carry[i] = float(v[-1])
                     lag[i].add(z)
-    return sums, xs, lag
+    return sums, zs, lag
 
 
 def axis_noise_streamed(spill: Spill, k: str, i0: int, i1: int, tau0_s: float, scale: float, *,
