@@ -269,10 +269,12 @@ def _remap(p, drops):
     return int(p) - sum(max(0, min(int(p), b) - a) for a, b in drops)
 
 
-def _decode_for_fit(cap: Capture):
+def _decode_for_fit(cap: Capture, on_batch=None):
     """A session with a static step longer than REPLAY_STATIC_MAX_S (an overnight run), read in
     chunks keeping only what the fit reads: every sample but the static step's head. Returns
-    ``(batch, stats, info, steps, note)`` or None for a capture that needs no trimming."""
+    ``(batch, stats, info, steps, note)`` or None for a capture that needs no trimming.
+    ``on_batch(batch)`` (optional) sees every decoded chunk, trimmed or not (``benchtool report``
+    spills the whole capture in the same pass)."""
     from . import stream
     from .batch import SampleBatch
 
@@ -296,6 +298,8 @@ def _decode_for_fit(cap: Capture):
     with stream.progress(cap.size_bytes, f"decoding {cap.raw_path.name}") as bar:
         sd = stream.StreamDecode(cap.raw_path, on_bytes=bar.update)
         for b in sd:
+            if on_batch is not None:
+                on_batch(b)
             keep = np.ones(len(b), bool)
             for a, e in drops:
                 keep &= ~((b.index >= a) & (b.index < e))

@@ -244,3 +244,48 @@ def test_wrapped_phase_gives_the_exact_sums(session_dir, small_chunks, monkeypat
             for case in ("int16", "forced"):
                 b = out[case, k]
                 assert np.array_equal(a.dev, b.dev) and np.array_equal(a.alpha, b.alpha) and np.array_equal(a.lo, b.lo)
+
+
+def test_report_of_a_long_capture_streams_its_static_step_and_session(session_dir, monkeypatch, tmp_path):
+    """A session whose static step outlasts what the fit reads: the report fits the trimmed batch
+    (as replay does) and draws the noise, Fig. 1 and the temperature from a spill of the whole
+    capture: the same envelopes and temperatures as the whole batch in memory, the noise of
+    ``benchtool noise``."""
+    from benchtool import replay
+    from benchtool.report import data as rdata
+    from benchtool.report.api import make_report
+
+    monkeypatch.setattr(replay, "REPLAY_STATIC_MAX_S", 30.0)
+    rep = make_report(session_dir, figures=True)
+    assert "the fit reads its last 30 s" in rep.html
+    # the same session, in memory
+    cap = capture.open_capture(session_dir)
+    b = cap.decoded.batch
+    t = (b.t_us - b.t_us[0]).astype(float) * 1e-6
+    T = b.temp_c.astype(float)
+    S = rdata._Session(capture.open_capture(session_dir), "3d", None, None)
+    assert S.long is not None and S.n < S.n_total == len(b)
+    tl = S.temp_long
+    k = max(1, int(round(S.fs)))
+    assert (tl["start_c"], tl["end_c"], tl["min_c"], tl["max_c"]) == (T[:k].mean(), T[-k:].mean(), T.min(), T.max())
+    X, Y = rdata.envelope(t, T, rdata.NCOLS)
+    assert np.array_equal(X, tl["X"], equal_nan=True) and np.array_equal(Y, tl["Y"], equal_nan=True)
+    xm, ym = rdata.envelope(t, T, min(rdata.NCOLS // 3, max(20, int(t[-1]))), mean=True)
+    assert np.array_equal(xm, tl["xm"], equal_nan=True)
+    np.testing.assert_allclose(tl["ym"], ym, rtol=1e-12)
+    # Fig. 1 over the whole static step
+    sp, _ = noise.spill_capture(cap)
+    with sp:
+        i0, i1, _, _ = noise.static_range(cap, sp)
+    part = b[i0:i1]
+    ts = (part.t_us - part.t_us[0]).astype(float) * 1e-6
+    env = S.static_env
+    assert env["n"] == i1 - i0 and env["length_s"] == ts[-1]
+    for i in range(3):
+        X, Y = rdata.envelope(ts, part.gyro_dps[:, i], rdata.NCOLS)
+        assert np.array_equal(X, env["X"], equal_nan=True) and np.array_equal(Y, env["Y"][:, i], equal_nan=True)
+    # the noise is benchtool noise's
+    st = noise.noise_report_streamed(capture.open_capture(session_dir), source=str(session_dir),
+                                     warnings=list(cap.warnings))
+    assert json.dumps(S.noise_rep, sort_keys=True) == json.dumps(st, sort_keys=True)
+    assert [f.filename for f in rep.figures if f.png is None] == []

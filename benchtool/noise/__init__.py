@@ -25,7 +25,7 @@ from .report import AXES, CONVENTIONS, DATASHEET, G0, imported_device, noise_rep
 from .text import format_report, temp_range_text  # noqa: F401
 from .kalibr import kalibr_yaml  # noqa: F401
 from .spill import SPILL_CHANNELS, Spill, spill_capture, static_range  # noqa: F401
-from .streamed import analysis_threads, axis_noise_streamed, noise_report_streamed  # noqa: F401
+from .streamed import analysis_threads, axis_noise_streamed, noise_report_spill, noise_report_streamed  # noqa: F401
 from .live import LiveAllan  # noqa: F401
 from .cli import cli_noise  # noqa: F401
 

@@ -417,42 +417,49 @@ def analysis_threads() -> int:
 def noise_report_streamed(cap, *, source: str = "", warnings: list | None = None, tmpdir=None) -> dict:
     """:func:`noise_report` of :func:`static_part` of a wire capture, in memory independent of its
     length (see the streamed-analysis notes above): same figures to rounding."""
-    from .. import stream
-
     sp, sd = spill_capture(cap, tmpdir)
     with sp:
-        i0, i1, where, warns = static_range(cap, sp)
-        if i1 - i0 < 2:
-            raise BenchtoolError(f"the static part ({where}) is empty")
-        _part_checks(cap, sp, sd.stats, i0, i1, warns)
-        warns = list(warnings or []) + warns
-        n = i1 - i0
-        if n < 64:
-            raise BenchtoolError(f"the static part has {n} samples: too short for noise analysis (needs >= 64)")
-        vals, cnts = _spill_hist(sp, i0, i1)
-        tau0 = _timing_warnings(n, vals, cnts, warns)
-        g, a = {}, {}
-        chans = [("g", ax, "g" + ax, sp.gyro_dps_per_lsb) for ax in AXES] + \
-                [("a", ax, "a" + ax, adis.ACCEL_G_PER_LSB) for ax in AXES]
-        with stream.progress(len(chans), "Allan deviation", unit="axes") as bar:
-            # the six axes are independent and numpy / BLAS / pread release the GIL: one thread
-            # per core (each holds its own ~20 MB of windows; the spill is read with pread)
-            from concurrent.futures import ThreadPoolExecutor
+        return noise_report_spill(cap, sp, sd.stats, sd.info if sd.infos else None, source=source, warnings=warnings)
 
-            with ThreadPoolExecutor(max_workers=analysis_threads()) as ex:
-                futs = [(kind, ax, ex.submit(axis_noise_streamed, sp, k, i0, i1, tau0, scale))
-                        for kind, ax, k, scale in chans]
-                for kind, ax, fut in futs:
-                    (g if kind == "g" else a)[ax] = fut.result()
-                    bar.advance(1)
-        ts = tmin = tmax = None
-        s = 0
-        for _, t in sp.iter_chunks("temp", i0, i1):
-            s += int(t.sum(dtype=np.int64))
-            lo, hi = int(t.min()), int(t.max())
-            tmin = lo if tmin is None else min(tmin, lo)
-            tmax = hi if tmax is None else max(tmax, hi)
-        ts = s / n
-        c = lambda v: adis.TEMP_C_AT_ZERO + v * adis.TEMP_C_PER_LSB  # noqa: E731
-        return _assemble(n, tau0, c(ts), c(tmin), c(tmax), g, a, source=source, where=where, warns=warns,
-                         info=sd.info if sd.infos else None)
+
+def noise_report_spill(cap, sp: Spill, stats, info, *, source: str = "", warnings: list | None = None) -> dict:
+    """:func:`noise_report_streamed` of a capture already spilled (``sp``; ``stats``: its
+    DecodeStats, ``info`` its first INFO frame's DeviceInfo or None): ``benchtool report`` on a
+    long capture spills it once for its noise and its whole-session figures."""
+    from .. import stream
+
+    i0, i1, where, warns = static_range(cap, sp)
+    if i1 - i0 < 2:
+        raise BenchtoolError(f"the static part ({where}) is empty")
+    _part_checks(cap, sp, stats, i0, i1, warns)
+    warns = list(warnings or []) + warns
+    n = i1 - i0
+    if n < 64:
+        raise BenchtoolError(f"the static part has {n} samples: too short for noise analysis (needs >= 64)")
+    vals, cnts = _spill_hist(sp, i0, i1)
+    tau0 = _timing_warnings(n, vals, cnts, warns)
+    g, a = {}, {}
+    chans = [("g", ax, "g" + ax, sp.gyro_dps_per_lsb) for ax in AXES] + \
+            [("a", ax, "a" + ax, adis.ACCEL_G_PER_LSB) for ax in AXES]
+    with stream.progress(len(chans), "Allan deviation", unit="axes") as bar:
+        # the six axes are independent and numpy / BLAS / pread release the GIL: one thread
+        # per core (each holds its own ~20 MB of windows; the spill is read with pread)
+        from concurrent.futures import ThreadPoolExecutor
+
+        with ThreadPoolExecutor(max_workers=analysis_threads()) as ex:
+            futs = [(kind, ax, ex.submit(axis_noise_streamed, sp, k, i0, i1, tau0, scale))
+                    for kind, ax, k, scale in chans]
+            for kind, ax, fut in futs:
+                (g if kind == "g" else a)[ax] = fut.result()
+                bar.advance(1)
+    ts = tmin = tmax = None
+    s = 0
+    for _, t in sp.iter_chunks("temp", i0, i1):
+        s += int(t.sum(dtype=np.int64))
+        lo, hi = int(t.min()), int(t.max())
+        tmin = lo if tmin is None else min(tmin, lo)
+        tmax = hi if tmax is None else max(tmax, hi)
+    ts = s / n
+    c = lambda v: adis.TEMP_C_AT_ZERO + v * adis.TEMP_C_PER_LSB  # noqa: E731
+    return _assemble(n, tau0, c(ts), c(tmin), c(tmax), g, a, source=source, where=where, warns=warns,
+                     info=info)

@@ -272,25 +272,39 @@ class _Session:
         self.timings: dict = {}
         t0 = time.perf_counter()
         self.cap = cap
-        dc = cap.decoded
+        from .long import open_long
+        from ..protocol import DecodedCapture
+
+        # a session with a static step longer than the fit reads (an overnight noise run): one
+        # streamed decode into the batch the fit reads and a spill of the whole capture for the
+        # noise and the whole-session figures (memory independent of the length); else in memory
+        self.long = lc = open_long(cap)
+        dc = cap.decoded if lc is None else DecodedCapture(lc.batch, lc.stats, [(0, lc.info)] if lc.info else [])
         self.dc = dc
         self.batch = b = dc.batch
         self.n = len(b)
         if self.n == 0:
             raise BenchtoolError(f"not a capture: {cap.path} has no sample frames")
+        self.n_total = self.n if lc is None else lc.n_total
         self.timings["decode_s"] = time.perf_counter() - t0
         self.t = (b.t_us - b.t_us[0]).astype(float) * 1e-6
         self.gyro = b.gyro_dps
         self.temp = b.temp_c
+        self.duration_s = float(self.t[-1]) if lc is None else lc.duration_s
         # mean rate over the record, counting the samples the decoder saw missing
-        self.fs = ((self.n - 1 + dc.stats.dropped) / self.t[-1] if self.n > 1 and self.t[-1] > 0
+        self.fs = ((self.n_total - 1 + dc.stats.dropped) / self.duration_s if self.n_total > 1 and self.duration_s > 0
                    else float("nan"))
         self.meta = cap.meta if cap.is_session and isinstance(cap.meta, dict) else {}
         self.events = cap.events if cap.is_session else []
         self.steps_all = steps_from_events(self.events) if cap.is_session else []
         from ..replay import usable_steps
 
-        self.steps = usable_steps(self.steps_all, self.n, cap.warnings) if cap.is_session else None
+        if lc is not None:
+            self.steps = lc.steps  # the trimmed batch's (remapped) steps
+            self.steps_whole = usable_steps(self.steps_all, self.n_total)
+        else:
+            self.steps = usable_steps(self.steps_all, self.n, cap.warnings) if cap.is_session else None
+            self.steps_whole = self.steps
         self.target = _target_temp(cap)
         self.sha256 = cap.sha256()
         info = dc.info
@@ -311,13 +325,67 @@ class _Session:
                 self.st.warnings.insert(0, f"the analysis passed in was not used ({why}); refitted the capture")
         self.timings["analysis_s"] = time.perf_counter() - t1
 
+        if lc is not None and lc.note and self.st.fit is not None:
+            self.st.fit.notes.append(lc.note)
         t2 = time.perf_counter()
         self.previous, self.previous_where = previous_profile(profiles_dir, self.serial, self.sha256)
-        self._noise()
+        self.static_env = None  # a long capture's Fig. 1 (the envelope over its whole static step)
+        self.temp_long = None  # a long capture's whole-session temperature (see LongCapture.temperature)
+        try:
+            if lc is not None:
+                self._noise_long()
+                self.temp_long = lc.temperature()
+                self._bands_long = self._step_bands_long()
+            else:
+                self._noise()
+        finally:
+            if lc is not None:
+                lc.close()
         self.timings["noise_s"] = time.perf_counter() - t2
         t3 = time.perf_counter()
         self.tracks = self._tracks()
         self.timings["tracks_s"] = time.perf_counter() - t3
+
+    def _noise_long(self) -> None:
+        """:meth:`_noise` of a long capture, from its spill: the noise report of the whole static
+        step (``benchtool noise``'s) and Fig. 1's envelope over it."""
+        from .. import noise
+
+        lc = self.long
+        self.static_batch = None
+        self.noise_rep = None
+        self.noise_error = None
+        try:
+            i0, i1, where, _ = noise.static_range(self.cap, lc.spill)
+        except BenchtoolError as e:
+            self.static_where = ""
+            self.noise_error = f"no static part: {e}"
+            return
+        self.static_where = where
+        try:
+            self.noise_rep = noise.noise_report_spill(self.cap, lc.spill, lc.stats, self.info,
+                                                      source=str(self.cap.path), warnings=list(self.cap.warnings))
+        except BenchtoolError as e:
+            self.noise_error = str(e)
+        except Exception as e:  # noqa: BLE001
+            self.noise_error = f"noise analysis failed: {type(e).__name__}: {e}"
+        if i1 - i0 >= 2:
+            self.static_env = lc.static_envelope(i0, i1)
+            rep = self.noise_rep
+            self.static_env["stats"] = ([(rep["gyro"][a]["mean_dps"], rep["gyro"][a]["sigma_dps"]) for a in AXES]
+                                        if rep is not None else None)
+
+    def _step_bands_long(self) -> list:
+        """:meth:`step_bands` of a long capture: the whole capture's steps at their session times."""
+        out = []
+        steps = [s for s in (self.steps_whole or []) if s.get("start") is not None and s.get("end") is not None
+                 and s.get("kind") in ("warmup", "static", "attitude", "track", "rest")]
+        at = self.long.time_at([p for s in steps for p in (int(s["start"]), min(int(s["end"]), self.n_total) - 1)])
+        for s in steps:
+            a, z = int(s["start"]), min(int(s["end"]), self.n_total) - 1
+            if z > a:
+                out.append((str(s.get("step")), str(s.get("kind")), at[a], at[z]))
+        return out
 
     # the static part and its noise
     def _noise(self) -> None:
@@ -440,6 +508,8 @@ class _Session:
 
     def step_bands(self) -> list[tuple[str, str, float, float]]:
         """(label, kind, t0, t1) of the session's steps (or the segments of a bare dump)."""
+        if self.long is not None:
+            return list(self._bands_long)
         out = []
         if self.steps:
             for s in self.steps:

@@ -121,16 +121,26 @@ def _shade_tracks(ax, tracks: list[_Track], label: bool) -> None:
 
 
 def _fig_static(S: _Session) -> bytes:
-    part = S.static_batch
-    t = (part.t_us - part.t_us[0]).astype(float) * 1e-6
-    g = part.gyro_dps
+    env = S.static_env  # a long capture's: its envelope over the whole static step, from the spill
+    if env is None:
+        part = S.static_batch
+        t = (part.t_us - part.t_us[0]).astype(float) * 1e-6
+        g = part.gyro_dps
+        n, t_end, temp = len(part), float(t[-1]), float(part.temp_c.mean())
+    else:
+        n, t_end, temp = env["n"], env["length_s"], env["temp_c"]
     fig = _figure(6.6)
     axs = fig.subplots(3, 1, sharex=True)
     for i, ax in enumerate(axs):
-        X, Y = envelope(t, g[:, i], NCOLS)
+        if env is None:
+            X, Y = envelope(t, g[:, i], NCOLS)
+            m, s = float(g[:, i].mean()), float(g[:, i].std(ddof=1)) if len(g) > 1 else float("nan")
+        else:
+            X, Y = env["X"], env["Y"][:, i]
+            m, s = env["stats"][i] if env["stats"] else (float("nan"), float("nan"))
+            m = float("nan") if m is None else m
         st = AXIS_STYLE[i]
         ax.plot(X, Y, color=st["color"], lw=0.7, solid_joinstyle="miter")
-        m, s = float(g[:, i].mean()), float(g[:, i].std(ddof=1)) if len(g) > 1 else float("nan")
         ax.axhline(m, color="#ffffff", lw=2.6, zorder=3)
         ax.axhline(m, color="#000000", lw=1.2, ls="--", zorder=4)
         ax.set_ylabel(f"ω_{AXES[i]} (°/s)")
@@ -138,9 +148,8 @@ def _fig_static(S: _Session) -> bytes:
                 transform=ax.transAxes, ha="right", va="top", fontsize=9,
                 bbox={"facecolor": "white", "edgecolor": "#888888", "boxstyle": "round,pad=0.25"})
     axs[-1].set_xlabel("time in the static capture (s)")
-    axs[-1].set_xlim(0, max(float(t[-1]), 1e-3))
-    temp = float(part.temp_c.mean())
-    _layout(fig, f"Fig. 1  Static gyro noise per axis: {len(part)} samples, {t[-1]:.1f} s at {temp:.2f} °C "
+    axs[-1].set_xlim(0, max(t_end, 1e-3))
+    _layout(fig, f"Fig. 1  Static gyro noise per axis: {n} samples, {t_end:.1f} s at {temp:.2f} °C "
                  f"(dashed: mean)", top_in=0.5, n=3)
     return _png(fig)
 
@@ -262,17 +271,26 @@ def _fig_temperature(S: _Session) -> bytes:
 
     fig = _figure(5.6)
     ax, az = fig.subplots(2, 1, sharex=True, gridspec_kw={"height_ratios": [1.5, 1.0]})
-    t, T = S.t, S.temp.astype(float)
-    span = float(t[-1] - t[0]) or 1.0
     bands = S.step_bands()
-    X, Y = envelope(t, T, NCOLS)
-    if t.shape[0] > 2 * NCOLS:
-        xm, ym = envelope(t, T, min(NCOLS // 3, max(20, int(span))), mean=True)
-    else:  # short: a running mean over ~1 s
-        w = max(1, min(t.shape[0], int(round(S.fs)) if _finite(S.fs) else 1))
-        c = np.concatenate(([0.0], np.cumsum(T)))
-        ym = (c[w:] - c[:-w]) / w
-        xm = t[w // 2: w // 2 + ym.shape[0]]
+    if S.temp_long is not None:  # a long capture: its whole session, from the spill
+        tl = S.temp_long
+        t0_, t1_ = 0.0, S.duration_s
+        span = t1_ or 1.0
+        X, Y, xm, ym = tl["X"], tl["Y"], tl["xm"], tl["ym"]
+        t_min, t_max = tl["min_c"], tl["max_c"]
+    else:
+        t, T = S.t, S.temp.astype(float)
+        t0_, t1_ = float(t[0]), float(t[-1])
+        t_min, t_max = float(T.min()), float(T.max())
+        span = float(t[-1] - t[0]) or 1.0
+        X, Y = envelope(t, T, NCOLS)
+        if t.shape[0] > 2 * NCOLS:
+            xm, ym = envelope(t, T, min(NCOLS // 3, max(20, int(span))), mean=True)
+        else:  # short: a running mean over ~1 s
+            w = max(1, min(t.shape[0], int(round(S.fs)) if _finite(S.fs) else 1))
+            c = np.concatenate(([0.0], np.cumsum(T)))
+            ym = (c[w:] - c[:-w]) / w
+            xm = t[w // 2: w // 2 + ym.shape[0]]
     fit_t = S.fit.temperature_c if S.fit is not None else (
         S.st.segments.temperature_c if S.st.segments is not None else float("nan"))
     for a in (ax, az):
@@ -296,10 +314,10 @@ def _fig_temperature(S: _Session) -> bytes:
         lo, hi = min(lo, fit_t - 0.3), max(hi, fit_t + 0.3)
     az.set_ylim(lo, hi)
     az.set_title(f"zoom: {lo:.1f} °C to {hi:.1f} °C", loc="left", fontsize=9.5)
-    ax.set_xlim(float(t[0]), float(t[-1]))
+    ax.set_xlim(t0_, t1_)
     az.set_xlabel("time in the session (s)   [shaded: the session's steps]")
     ax.legend(loc="lower right", framealpha=0.95)
-    _layout(fig, f"Temperature over the session ({T.min():.2f} °C to {T.max():.2f} °C)", top_in=0.75, gap_in=0.45,
+    _layout(fig, f"Temperature over the session ({t_min:.2f} °C to {t_max:.2f} °C)", top_in=0.75, gap_in=0.45,
             n=2)
     return _png(fig)
 
@@ -315,7 +333,7 @@ def _figures(S: _Session) -> list[ReportFigure]:
                          "The gyro rate of each axis during the static capture (°/s against time), as the paper's "
                          "Fig. 1; long records are drawn as the min/max envelope per pixel column. "
                          + (f"Static part: {S.static_where}." if S.static_where else ""))
-        if S.static_batch is not None and len(S.static_batch) >= 2:
+        if (S.static_batch is not None and len(S.static_batch) >= 2) or S.static_env is not None:
             f.png = _fig_static(S)
         else:
             f.missing = S.noise_error or "no static capture"

@@ -86,17 +86,24 @@ def _header_rows(S: _Session) -> list[tuple[str, str]]:
     rows.append(("Outcome", txt))
     rows.append(("Started", _e(S.meta.get("started") or "—")))
     rows.append(("Ended", _e(S.meta.get("ended") or "(not recorded)")))
-    T = S.temp.astype(float)
-    k = max(1, int(round(S.fs))) if _finite(S.fs) else 1
-    t_start = float(T[:k].mean())
-    t_end = float(T[-k:].mean())
+    if S.temp_long is not None:  # a long capture: its whole session, from the spill
+        tl = S.temp_long
+        t_start, t_end, t_min, t_max = tl["start_c"], tl["end_c"], tl["min_c"], tl["max_c"]
+    else:
+        T = S.temp.astype(float)
+        k = max(1, int(round(S.fs))) if _finite(S.fs) else 1
+        t_start = float(T[:k].mean())
+        t_end = float(T[-k:].mean())
+        t_min, t_max = float(T.min()), float(T.max())
     fit_t = S.fit.temperature_c if S.fit is not None else (
         S.st.segments.temperature_c if S.st.segments is not None else float("nan"))
     rows.append(("Temperatures", f"start {_num(t_start, '.2f', '°C')}, end {_num(t_end, '.2f', '°C')}, "
-                                 f"range {_num(T.min(), '.2f')} to {_num(T.max(), '.2f', '°C')} over the session; "
+                                 f"range {_num(t_min, '.2f')} to {_num(t_max, '.2f', '°C')} over the session; "
                                  f"fit data at {_num(fit_t, '.2f', '°C')} (target {S.target:.1f} °C)"))
-    dur = float(S.t[-1])
-    rows.append(("Data", f"{S.n} samples, {dur:.2f} s, mean rate {_num(S.fs, '.3f', 'Hz')}"))
+    dur = S.duration_s
+    rows.append(("Data", f"{S.n_total} samples, {dur:.2f} s, mean rate {_num(S.fs, '.3f', 'Hz')}"
+                         + (f" (the fit read {S.n} of them: {_e(S.long.note)})" if S.long is not None and S.long.note
+                            else "")))
     st = S.dc.stats
     bad = lambda x: f'<span class="bad">{x}</span>' if x else str(x)  # noqa: E731
     gaps = st.gaps
