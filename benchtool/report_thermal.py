@@ -18,6 +18,8 @@ def fit_for_report(batch, steps) -> tuple[fth.ThermalModel | None, str]:
         return fth.fit_batch(batch, steps=steps), ""
     except BenchtoolError as e:
         return None, str(e)
+    except (np.linalg.LinAlgError, ValueError) as e:  # as replay's thermal.fit_own: the report still draws
+        return None, f"the thermal fit failed: {type(e).__name__}: {e}"
 
 
 def saved_model(profile: dict | None) -> fth.ThermalModel | None:
