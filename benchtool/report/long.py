@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..sensors import adis16405 as adis
 from .data import NCOLS
 
 
@@ -67,10 +66,6 @@ class EnvelopeSum:
             X = np.insert(X, ins, np.nan)
             Y = np.insert(Y, ins, np.nan, axis=0)
         return X, Y
-
-
-def _temp_c(lsb: np.ndarray) -> np.ndarray:
-    return adis.TEMP_C_AT_ZERO + lsb * adis.TEMP_C_PER_LSB
 
 
 class LongCapture:
@@ -135,7 +130,7 @@ class LongCapture:
         head = tail = None
         lo, hi = np.inf, -np.inf
         for (a, t), (_, T) in zip(self.times(), sp.iter_chunks("temp", 0, sp.n)):
-            T = _temp_c(T.astype(float))
+            T = sp.sensor.temp_c(T.astype(float))
             env.add(t, T)
             envm.add(t, T)
             lo, hi = min(lo, float(T.min())), max(hi, float(T.max()))
@@ -163,7 +158,7 @@ class LongCapture:
             tsum += int(sp.read("temp", a, b).sum(dtype=np.int64))
         X, Y = env.result()
         n = i1 - i0
-        return {"X": X, "Y": Y, "length_s": last, "n": n, "temp_c": float(_temp_c(tsum / n)) if n else float("nan")}
+        return {"X": X, "Y": Y, "length_s": last, "n": n, "temp_c": float(sp.sensor.temp_c(tsum / n)) if n else float("nan")}
 
 
 def open_long(cap):
