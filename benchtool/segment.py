@@ -558,17 +558,18 @@ def _grow_rests(det: RestDetector, span: slice, static: slice | None, tracks: li
             if ra.start < mid < rb.stop:
                 tracks[ka].rest_after = slice(ra.start, mid)
                 tracks[kb].rest_before = slice(mid, rb.stop)
-        elif sides == ["a"]:
+        elif sides == ["a"]:  # the last track's end rest: as auto, its first track_rest_s of the stretch
             ra = tracks[mem[0][1]].rest_after
-            tracks[mem[0][1]].rest_after = slice(ra.start, max(ra.stop, S.stop))
+            tracks[mem[0][1]].rest_after = slice(ra.start, max(ra.stop, min(S.stop, ra.start + rl)))
         elif sides == ["b"]:
             t = tracks[mem[0][1]]
             rb = t.rest_before
             if static is not None and S.start <= static.start < S.stop:
-                # the static capture's stretch: its last track_rest_s start the track (as auto does)
-                if rb.stop - rl - static.start >= int(round(min_static_s * fs)) and rb.stop - rl < rb.start:
+                # the static capture's stretch: its last track_rest_s start the track and the static
+                # capture runs up to them, as a bare dump's (auto) do, however long the track's own rest
+                if rb.stop - rl - static.start >= int(round(min_static_s * fs)):
                     t.rest_before = slice(rb.stop - rl, rb.stop)
-                    static = slice(static.start, min(static.stop, rb.stop - rl))
+                    static = slice(static.start, rb.stop - rl)
             elif static is None or static.stop <= S.start:
                 t.rest_before = slice(min(rb.start, S.start), rb.stop)
     return static
@@ -803,6 +804,12 @@ def auto(batch: SampleBatch, target_temp_c: float = TARGET_TEMP_C, temp_tol_c: f
                          "at the next rest")
     # a rest between two tracks is split in halves: the end of one, the start of the next
     tracks = _tracks_between(bounds, "track", sep="")
+    if tracks:  # the last track's end rest: its first track_rest_s, as the first one's start rest is
+        # the static capture's last (the still stretch after a guided session's last track runs on
+        # while its fit and save do: the session's own fit never saw it)
+        t = tracks[-1]
+        t.rest_after = slice(t.rest_after.start, min(t.rest_after.stop, t.rest_after.start + rl))
+        t.span = slice(t.span.start, t.rest_after.stop)
     if e0 < n:
         notes.append(f"data after {e0 / fs:.1f} s not used (temperature not settled at the target)")
     all_rests = rests[k0:]

@@ -261,7 +261,7 @@ def cli_session(args) -> int:
         if bench:
             bench.stop()
         raise
-    hand = SimulatedHand(bench.sim, proc.simulate.tracks) if bench else None
+    hand = SimulatedHand(bench.sim, proc.simulate.tracks, sync=auto) if bench else None
 
     def reconnect(engine):
         if bench is not None:
@@ -382,7 +382,7 @@ def run_session(procedure, *, bench=None, source=None, capture_dir, profiles_dir
     capture = CaptureWriter(capture_dir, metadata={"procedure": procedure.name, "serial": serial,
                                                    "source": "simulated" if bench else "serial"},
                             background_sync=True)
-    hand = SimulatedHand(bench.sim, procedure.simulate.tracks) if bench else None
+    hand = SimulatedHand(bench.sim, procedure.simulate.tracks, sync=auto) if bench else None
 
     def reconnect(engine):
         src = bench.open_source(capture, engine.source_callback())

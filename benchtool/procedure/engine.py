@@ -152,6 +152,9 @@ class Engine:
         self._dirty = True
         self._force = True
         self._pending: collections.deque = collections.deque()  # internal follow-ups (advance, redo)
+        # --auto: the sample where the last step ended (a step's own end, not where the batch that
+        # carried it ended): the next data-taking step starts there (see _goto)
+        self.edge: int | None = None
         # data
         self.n = 0
         self._chunks: list = []  # [(start index, SampleBatch)]
@@ -391,6 +394,24 @@ class Engine:
         if self._epoch_k0 is None:
             return None
         return self._epoch_base + (int(k) - self._epoch_k0) - self._epoch_dropped
+
+    def index_to_sensor(self, i: int) -> int | None:
+        """The inverse of :meth:`sensor_to_index`."""
+        if self._epoch_k0 is None:
+            return None
+        return int(i) - self._epoch_base + self._epoch_k0 + self._epoch_dropped
+
+    def hand_hold(self, i: int) -> None:
+        """(--auto, simulated hand) The session's next decision falls at sample ``i`` (the end of the
+        step being judged): the simulated sensor waits there, so the hand acts at that sample."""
+        if self.hand is not None and self.auto:
+            k = self.index_to_sensor(i)
+            if k is not None:
+                self.hand.hold_at(k)
+
+    def hand_release(self) -> None:
+        if self.hand is not None and self.auto:
+            self.hand.release()
 
     # --- capture events ---------------------------------------------------------------------
     def event(self, event_kind: str, /, **fields) -> None:
@@ -741,8 +762,19 @@ class Engine:
         self.i_step = i
         st = self.current
         if st is not None:
+            if not getattr(st, "holds_hand", False):
+                self.hand_release()
             self.later(st.begin)
+            if self.auto and getattr(st, "from_edge", False):
+                self.later(lambda: self._from_edge(st))
         self.changed(force=True)
+
+    def _from_edge(self, st) -> None:
+        """(--auto) A data-taking step starts where the previous step ended, inside the batch that
+        carried that end: the samples after it go to the new step now. So every step's edges are
+        sample indices the data define (a duration, a settled bin), not the batch timing."""
+        if st is self.current and self.edge is not None and self.edge < self.n and st.status == RUNNING:
+            st.on_data(self.edge, self.n)
 
     def goto(self, key: str) -> None:
         self._goto(next(i for i, s in enumerate(self.steps) if s.key == key))
@@ -789,6 +821,7 @@ class Engine:
         cur = self.current
         if cur is not None:
             cur.close_open_event("fail" if outcome != "pass" else "pass", reason or outcome)
+        self.hand_release()
         self.stop_source()
         self.outcome = outcome
         self.end_reason = reason

@@ -4,6 +4,13 @@ The engine asks the hand to perform a track attempt when the operator (or ``--au
 the simulated sensor queues rest, motion, rest from its current time. The hand answers with the
 attempt's sample indices in the *sensor's* count; the engine maps them to its own (received)
 sample count with the stream's sequence numbers (:meth:`Engine._sensor_to_index`).
+
+``sync=True`` (``--auto``: nobody's reaction time to model): the hand acts at the samples the
+session defines, not whenever the wall clock has got to. The session says where its next decision
+falls (:meth:`SimulatedHand.hold_at`: the end of the still step or track it is judging) and the
+pty simulator waits there (:meth:`PtySimulator.hold_at`); the attempt the session then starts
+begins exactly at that sample, and the simulator waits again at the attempt's end. So the same seed
+gives the same session, sample for sample, however the batches arrive.
 """
 
 from __future__ import annotations
@@ -16,8 +23,9 @@ class SimulatedHand:
     :class:`~benchtool.sources.simulated.SimulatedADIS16405`). ``plan``: the kinds of the successive
     track attempts ("normal", "saturating", "small", "none"); after the plan, "normal"."""
 
-    def __init__(self, sim, plan=()) -> None:
+    def __init__(self, sim, plan=(), *, sync: bool = False) -> None:
         self.sim = sim
+        self.sync = bool(sync)
         self.sensor = getattr(sim, "sensor", sim)
         self.plan = list(plan)
         for k in self.plan:
@@ -53,6 +61,18 @@ class SimulatedHand:
             d -= 65536
         return k_est + d
 
+    def _holds(self) -> bool:
+        return self.sync and hasattr(self.sim, "hold_at")
+
+    def hold_at(self, k: int | None) -> None:
+        """(sync) The session's next decision falls at sensor sample ``k``: the simulator waits
+        there (None: it runs freely)."""
+        if self._holds():
+            self.sim.hold_at(k)
+
+    def release(self) -> None:
+        self.hold_at(None)
+
     def next_kind(self) -> str:
         return self.plan[self.attempts] if self.attempts < len(self.plan) else "normal"
 
@@ -61,6 +81,21 @@ class SimulatedHand:
         (sensor sample indices) and the truth record under "truth" (None for "none")."""
         kind = kind or self.next_kind()
         self.attempts += 1
+        sim = self.sim
+        lock = getattr(sim, "_lock", None)
+        if lock is None:
+            return self._perform(kind, rest_s, motion_s)
+        with lock:  # (sync) start at the hold, wait at the attempt's end: one step for the writer
+            hold = sim.hold if self._holds() else None
+            sen = self.sensor
+            if hold is not None and sen.queue_end_s < hold / sen.sample_rate_hz:
+                sen.hold_still(hold / sen.sample_rate_hz - sen.queue_end_s)  # the writer is not there yet
+            rec = self._perform(kind, rest_s, motion_s)
+            if self._holds():
+                sim.hold_at(rec["end"])
+            return rec
+
+    def _perform(self, kind: str, rest_s: float, motion_s: float) -> dict:
         sim = self.sim
         if kind == "none":
             sen = self.sensor

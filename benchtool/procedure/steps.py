@@ -135,6 +135,8 @@ class Step:
     overridable = False
     interruptible = True
     max_auto_redos = 0
+    from_edge = False  # --auto: starts at the sample where the previous step ended (Engine._goto)
+    holds_hand = False  # --auto: the simulated hand waits for this step's decisions (Engine.hand_hold)
 
     def __init__(self, engine) -> None:
         self.e = engine
@@ -283,6 +285,8 @@ class Step:
         self.e.event("step_end", **fields)
 
     def finish_ok(self, message: str, sample: int | None = None, **kw) -> None:
+        if sample is not None or self.from_edge:
+            self.e.edge = int(self.e.n if sample is None else sample)  # the next step starts here
         self.outcome = worst(self.ms) if len(self.ms) else PASS
         self.status = DONE
         self.phase = ""
@@ -341,9 +345,12 @@ class ConnectStep(Step):
         self.progress = min(1.0, span / need) if need > 0 else 1.0
         self.message = f"{n} samples received" + ("" if e.info is not None else "; waiting for an INFO frame")
         if span >= need and e.info is not None and n >= 2:
-            self._evaluate(span, n)
+            # measured up to the first sample at measure_s (not the end of the batch that carried
+            # it): the connect step ends at a sample the data define
+            i_end = min(e.n, max(self.i_start + 2, e.index_at_time(self.t0_us + need * 1e6, self.i_start) + 1))
+            self._evaluate((e.t_us_at(i_end - 1) - self.t0_us) * 1e-6, i_end - self.i_start, i_end)
 
-    def _evaluate(self, span: float, n: int) -> None:
+    def _evaluate(self, span: float, n: int, i_end: int | None = None) -> None:
         e = self.e
         c = self.p.connect
         lim = c.limits
@@ -360,7 +367,7 @@ class ConnectStep(Step):
                                    note="" if rng == c.expected_range_dps else
                                    f"the procedure's limits assume ±{c.expected_range_dps} °/s"))
         ms.add(Measurement.info("firmware", info.firmware or "(none)", label="bridge firmware"))
-        dropped = e.dropped - self.dropped0
+        dropped = e.dropped - self.dropped0 if i_end is None else e.dropped_between(self.i_start, i_end - 1)
         rate = (n - 1 + dropped) / span
         nominal = float(info.nominal_rate_hz)
         ms.add(Measurement.info("nominal_rate_hz", nominal, "Hz", label="nominal rate", fmt=".1f"))
@@ -377,7 +384,8 @@ class ConnectStep(Step):
         if bad is not None:
             self.finish_fail(f"{bad.label}: {bad.value_text()} (limit {bad.limit_text()})", device=dev)
         else:
-            self.finish_ok(f"{adis.MODEL} on {e.source_label or 'the link'}: {rate:.1f} Hz, ±{rng} °/s", device=dev)
+            self.finish_ok(f"{adis.MODEL} on {e.source_label or 'the link'}: {rate:.1f} Hz, ±{rng} °/s", device=dev,
+                           sample=i_end)
 
     def on_tick(self) -> None:
         if self.status != RUNNING:
@@ -412,7 +420,7 @@ class IdentifyStep(Step):
         e = self.e
         self.attempt += 1
         self.ms.clear()
-        self.open_event("identify", e.n)
+        self.open_event("identify", e.edge if e.auto and e.edge is not None else e.n)
         given = e.serial_given
         bridge = (e.info.serial if e.info is not None else "") or ""
         self.status = INPUT
@@ -500,6 +508,7 @@ class WarmupStep(Step):
     kind = "warmup"
     overridable = True
     interruptible = False
+    from_edge = True
     BIN_S = 0.5
 
     def __init__(self, engine) -> None:
@@ -558,9 +567,9 @@ class WarmupStep(Step):
     def _close_points(self) -> None:
         pass
 
-    def _record_step(self) -> None:
+    def _record_step(self, i_end: int | None = None) -> None:
         if self.i_start is not None:
-            self.e.warmup_step = an.step_dict("warmup", "warmup", self.i_start, self.e.n)
+            self.e.warmup_step = an.step_dict("warmup", "warmup", self.i_start, self.e.n if i_end is None else i_end)
 
     def on_data(self, i0: int, i1: int) -> None:
         if self.status not in (RUNNING, FAILED):
@@ -575,12 +584,14 @@ class WarmupStep(Step):
             self.T0 = float(T[: min(len(T), 200)].mean())
             self.open_event("warmup", i0, attempt=self.attempt)
         keys = np.floor((t - self.t_begin) / self.BIN_S).astype(np.int64)
-        # the partial bin carried over, then complete bins
+        # the partial bin carried over, then complete bins; judged as each bin completes, at the
+        # bin's end (its last sample + 1): the step ends at a sample the data define, whatever
+        # the batches
         starts = np.flatnonzero(np.diff(keys, prepend=keys[0] - 1))
         sums = np.add.reduceat(T, starts)
         cnts = np.diff(np.append(starts, len(T)))
         ks = keys[starts]
-        for k, s, c in zip(ks.tolist(), sums.tolist(), cnts.tolist()):
+        for k, s, c, j in zip(ks.tolist(), sums.tolist(), cnts.tolist(), starts.tolist()):
             if self._pk is None or k == self._pk:
                 self._pk = k
                 self._ps += s
@@ -588,8 +599,11 @@ class WarmupStep(Step):
             else:
                 self.pts_t.append(self.t_begin + (self._pk + 0.5) * self.BIN_S)
                 self.pts_T.append(self._ps / self._pn)
+                t_end = self.t_begin + (self._pk + 1) * self.BIN_S
                 self._pk, self._ps, self._pn = k, s, c
-        self._evaluate(float(t[-1]), i1)
+                self._evaluate(t_end, i0 + j)
+                if self.status not in (RUNNING, FAILED):
+                    return
 
     def judging_window_s(self) -> float:
         """The window the slope is judged over: the procedure's, but at least long enough that
@@ -665,7 +679,7 @@ class WarmupStep(Step):
         if in_band and steady:
             self.ms.add(m_T)
             self.ms.add(m_s)
-            self._record_step()
+            self._record_step(i1)
             self.e.update_meta(warmup={"temperature_c": T_now, "slope_c_per_min": slope, "elapsed_s": elapsed,
                                        "judged_over_s": win})
             self.finish_ok(f"Stable at {T_now:.2f} °C ({slope:+.3f} °C/min over {win:.0f} s) after {elapsed:.0f} s. "
@@ -678,7 +692,7 @@ class WarmupStep(Step):
                                             note=f"heater stalled {abs(gap):.2f} °C {'below' if gap < 0 else 'above'} "
                                                  f"the {tgt:g} °C target"))
             self.ms.add(m_s)
-            self._record_step()
+            self._record_step(i1)
             text = (f"The heater stalled at {T_now:.2f} °C, {abs(gap):.2f} °C {'short of' if gap < 0 else 'above'} "
                     f"the {tgt:g} °C target (no change over {stall:.0f} s): going on at {T_now:.2f} °C; "
                     "the profile records that temperature.")
@@ -752,6 +766,8 @@ class StillStep(Step):
     max_restarts = 5
     overridable = True
     max_auto_redos = 1
+    from_edge = True
+    holds_hand = True
 
     def duration_s(self) -> float:
         raise NotImplementedError
@@ -812,6 +828,11 @@ class StillStep(Step):
             self.i_start = i0
             self.t0_us = e.t_us_at(i0)
             self.open_event(self.key, i0, attempt=self.attempt, restart=self.restarts)
+            # (--auto, simulated hand) the sensor waits just past this step's end, for the step after
+            # it to begin at a defined sample (a track: the hand starts there); from the nominal
+            # rate, with room for the clocks' tolerance
+            rate = float(e.info.nominal_rate_hz) if e.info is not None else e.fs
+            e.hand_hold(i0 + int(math.ceil(self.duration_s() * rate * 1.01)) + 8)
         a = max(i0, self.i_start)
         b = e.batch(a, i1)
         t_end = self.t0_us + self.duration_s() * 1e6
@@ -845,6 +866,7 @@ class StillStep(Step):
         """The still samples of this attempt as they arrive (a hook: the static step's live Allan)."""
 
     def _motion(self, reason: str) -> None:
+        self.e.hand_release()  # the step waits for the sensor to be still again: let it stream
         self.restarts += 1
         msg = f"motion detected ({reason})"
         self.close_open_event("redo", msg)
@@ -1308,6 +1330,7 @@ class AttitudeStep(StillStep):
 
 
 class TracksStep(Step):
+    holds_hand = True
     key = "tracks"
     kind = "track"
 

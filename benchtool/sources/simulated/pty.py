@@ -34,7 +34,7 @@ class PtySimulator:
 
     def __init__(self, sensor: SimulatedADIS16405 | None = None, *, seed: int = 0, speed: float = 1.0,
                  chunk_s: float = 0.02, tx_buffer_s: float = 0.25, duration_s: float | None = None,
-                 **sensor_kw) -> None:
+                 max_hold_s: float = 1.0, **sensor_kw) -> None:
         if speed <= 0:
             raise ValueError("speed must be > 0")
         self.sensor = sensor if sensor is not None else SimulatedADIS16405(seed, **sensor_kw)
@@ -57,6 +57,22 @@ class PtySimulator:
         self.samples_dropped = 0
         self.bytes_written = 0
         self.error: BaseException | None = None
+        self.max_hold_s = float(max_hold_s)
+        self._hold: int | None = None  # sensor sample index the writer waits at (see hold_at)
+        self.holds = 0  # holds reached (the writer waited at one)
+        self.hold_timeouts = 0  # holds let go after max_hold_s
+
+    def hold_at(self, k: int | None) -> None:
+        """Generate up to sensor sample ``k`` (exclusive) and wait there; None: run freely.
+        A ``k`` already generated holds nothing."""
+        with self._lock:
+            self._hold = None if k is None or int(k) <= self.sensor.samples else int(k)
+
+    @property
+    def hold(self) -> int | None:
+        """The sensor sample the writer waits at (None: it runs freely)."""
+        with self._lock:
+            return self._hold
 
     # hand commands (thread-safe)
     def start_track(self, **kw) -> TrackTruth:
@@ -172,6 +188,7 @@ class PtySimulator:
         wall0 = time.monotonic()
         k_start = sen.samples
         final = False
+        held_since = None  # wall time the writer reached the current hold
         while not self._stop.is_set():
             tick = time.monotonic()
             sim_s = (tick - wall0) * self.speed
@@ -179,6 +196,20 @@ class PtySimulator:
                 sim_s, final = self.duration_s, True
             with self._lock:
                 due = k_start + int(sim_s * fs) - sen.samples
+                hold = self._hold
+                if hold is not None and not final and sen.samples >= hold:  # waiting at the hold
+                    due = 0
+                    k_start = sen.samples - int(sim_s * fs)  # the pace resumes from here: no burst
+                    if held_since is None:
+                        held_since = tick
+                        self.holds += 1
+                    elif tick - held_since > self.max_hold_s:
+                        self._hold = None
+                        self.hold_timeouts += 1
+                else:
+                    held_since = None
+                    if hold is not None and not final:
+                        due = min(due, hold - sen.samples)
                 if due > 0:
                     data, ends, is_sample = sen.read_frames(due)
                 else:
