@@ -528,11 +528,13 @@ def _grow_static(det: RestDetector, static: slice, settled: slice, steps: list, 
 
 
 def _grow_rests(det: RestDetector, span: slice, static: slice | None, tracks: list, noise: NoiseFloor,
-                min_rest_s: float, fs: float, track_rest_s: float = 3.0, min_static_s: float = 10.0) -> slice | None:
+                min_rest_s: float, fs: float, track_rest_s: float = 3.0, min_static_s: float = 10.0,
+                grow_static: bool = True) -> slice | None:
     """The tracks' rests grown, as a bare dump's (:func:`auto`), over the still stretch each lies in:
     a stretch shared by the end of one track and the start of the next is split in halves, the last
-    track's end rest runs to the end of its stretch, and the first track's start rest is the last
-    ``track_rest_s`` of the static capture's stretch (the static capture then ends there). Only the
+    track's end rest is the first ``track_rest_s`` of its stretch (at least its own), and the first
+    track's start rest is the last ``track_rest_s`` of the static capture's stretch (the static
+    capture then ends there; with ``grow_static`` it runs up to there). Only the
     outer edges move (a rest's edge at its motion stays), so the integration windows do not
     change. Returns the static capture (shortened when its tail became the first rest); the
     tracks are changed in place."""
@@ -565,11 +567,11 @@ def _grow_rests(det: RestDetector, span: slice, static: slice | None, tracks: li
             t = tracks[mem[0][1]]
             rb = t.rest_before
             if static is not None and S.start <= static.start < S.stop:
-                # the static capture's stretch: its last track_rest_s start the track and the static
-                # capture runs up to them, as a bare dump's (auto) do, however long the track's own rest
-                if rb.stop - rl - static.start >= int(round(min_static_s * fs)):
+                # the static capture's stretch: its last track_rest_s start the track (as auto does);
+                # a grown static capture then runs up to them, however long the track's own rest
+                if rb.stop - rl - static.start >= int(round(min_static_s * fs)) and (grow_static or rb.stop - rl < rb.start):
                     t.rest_before = slice(rb.stop - rl, rb.stop)
-                    static = slice(static.start, rb.stop - rl)
+                    static = slice(static.start, rb.stop - rl if grow_static else min(static.stop, rb.stop - rl))
             elif static is None or static.stop <= S.start:
                 t.rest_before = slice(min(rb.start, S.start), rb.stop)
     return static
@@ -699,7 +701,7 @@ def from_steps(batch: SampleBatch, steps: list[dict], target_temp_c: float = TAR
     static, noise = _static_from_steps(det, steps, statics, settled, n, min_rest_s, fs, notes, warnings)
     tracks, extra, all_rests = _tracks_from_steps(det, steps, n, noise, min_rest_s, fs, split_tracks)
     if extend_rests and tracks:
-        static = _grow_rests(det, span, static, tracks, noise, min_rest_s, fs)
+        static = _grow_rests(det, span, static, tracks, noise, min_rest_s, fs, grow_static=settled is not None)
     if static is not None:  # a still step the grown static capture took in serves once
         extra = [(nm, r) for nm, r in extra if r.stop <= static.start or r.start >= static.stop]
     off, sub = det.s0, det.sub

@@ -50,13 +50,10 @@ def test_auto_session_profile_within_3_sigma_of_truth(tmp_path, capsys):
     z = (fit - truth) / sig
     assert prof["fit"]["prior"] == "alignment"
     assert np.all(np.isfinite(z))
-    # KNOWN DEFECT (open in issue 9's note): the live session over a pty is not repeatable run to run
-    # (its step edges follow the batch timing) and seed 3's scale z has come out at 2.x, 3.07, 3.12 and
-    # 4.07σ in four quiet runs, so the live fit's σ for it is too small by up to ~1.4x. Until that is
-    # fixed the test holds the σ honest in aggregate (RMS of the 12 z-scores < 2) and bounds the worst
-    # at 5σ; the 20-seed bench (bench/bench_session_seeds.py) measures the per-parameter 3σ figure.
-    assert float(np.sqrt(np.mean(z ** 2))) < 2.0 and np.all(np.abs(z) < 5.0), \
-        f"parameters off the truth by {np.round(z, 2)} σ"
+    # every one of the 12 within 3σ. The session is the same run to run: the simulated hand acts at
+    # the samples the session defines (step ends, not batch arrivals), so this is one fixed draw (it
+    # was a new one each run: seed 3's scale z came out anywhere from -1.4 to 4.1σ)
+    assert np.all(np.abs(z) < 3.0), f"parameters off the truth by {np.round(z, 2)} σ"
     # the record is complete: the raw bytes decode without gaps, the tracks and the end are there
     c = open_capture(cap)
     assert c.decoded.stats.dropped == 0 and c.decoded.stats.crc_errors == 0
@@ -72,6 +69,45 @@ def test_auto_session_profile_within_3_sigma_of_truth(tmp_path, capsys):
     rp = replay_capture(cap, profiles_dir=None).profile
     np.testing.assert_allclose(th["coeffs_dps"], rp["gyro"]["thermal"]["coeffs_dps"], rtol=1e-6, atol=1e-9)
     assert ("thermal" in prof.get("accel", {})) == ("thermal" in rp.get("accel", {}))
+    # the live session's raw bytes alone (the sensor kept streaming through its fit and save) give
+    # its profile within 0.2 σ, as the in-process sessions' do (test_replay_of_the_bare_dump_...)
+    import shutil
+
+    dump = tmp_path / "bare" / "raw.bin"
+    dump.parent.mkdir()
+    shutil.copy(cap / "raw.bin", dump)
+    bg = replay_capture(dump, save=False).profile["gyro"]
+    bfit = np.concatenate([bg["bias_dps"], bg["scale"], [bg["cross"][i][j] for i, j in idx]])
+    assert np.all(np.abs(bfit - fit) / sig < 0.2), f"bare replay vs session {np.round((bfit - fit) / sig, 3)} σ"
+
+
+def _steps_and_gyro(tmp_path, name):
+    proc = short_procedure(tmp_path / f"{name}.toml", tracks={"count": 4})
+    rc = main(["session", "--simulate", "--auto", "--speed", "40", "--seed", "1", "--procedure", str(proc),
+               "--captures", str(tmp_path / name / "caps"), "--profiles", str(tmp_path / name / "profs")])
+    assert rc == 0
+    ev = events_of(_only(tmp_path / name / "caps"))
+    edges = [(e["event"], e["step"], e["sample"]) for e in ev
+             if e["event"] in ("step_start", "step_end") and e.get("kind") in ("warmup", "static", "attitude", "track")]
+    g = tomllib.loads((tmp_path / name / "profs" / "SIM-00001" / "current.toml").read_text())["gyro"]
+    return edges, g
+
+
+def test_auto_session_on_the_simulator_is_the_same_every_run(tmp_path, capsys):
+    """Over a real pty, whatever the batch timing: the step edges are samples the data define (a
+    settled bin, a duration, the hand's attempt) and the hand acts at them, so a seed gives the same
+    steps and the same fit every run; consecutive steps share their edge sample."""
+    e1, g1 = _steps_and_gyro(tmp_path, "a")
+    e2, g2 = _steps_and_gyro(tmp_path, "b")
+    assert e1 == e2
+    for k in ("bias_dps", "scale", "cross", "bias_sigma_dps", "scale_sigma", "cross_sigma"):
+        np.testing.assert_allclose(g1[k], g2[k], rtol=1e-9, atol=1e-12, err_msg=k)
+    starts = [(s, i) for ev, s, i in e1 if ev == "step_start"]
+    ends = {s: i for ev, s, i in e1 if ev == "step_end"}  # (the last end of a step: its accepted attempt)
+    assert [s for s, _ in starts[:4]] == ["warmup", "static", "attitude", "track1"] and len(starts) >= 7
+    for (a, _), (b, i) in zip(starts, starts[1:]):
+        gap = i - ends[a]
+        assert 0 <= gap <= (40 if b == "track1" else 0), (a, b, gap)  # track1: past the attitude's hold
 
 
 def test_auto_session_redoes_a_rejected_track(tmp_path, capsys):

@@ -509,7 +509,9 @@ class WarmupStep(Step):
     overridable = True
     interruptible = False
     from_edge = True
+    holds_hand = True
     BIN_S = 0.5
+    LOOKAHEAD_S = 3.0
 
     def __init__(self, engine) -> None:
         super().__init__(engine)
@@ -578,6 +580,10 @@ class WarmupStep(Step):
         b = e.batch(i0, i1)
         t = (b.t_us - e.t_first_us) * 1e-6
         T = b.temp_c.astype(float)
+        # (--auto, simulated hand) the sensor streams at most LOOKAHEAD_S past what the session has
+        # judged: when the warm-up ends, the static step's hold (at its end) is still ahead of it
+        rate = float(e.info.nominal_rate_hz) if e.info is not None else e.fs
+        e.hand_hold(i1 + int(self.LOOKAHEAD_S * rate))
         if self.t_begin is None:
             self.t_begin = float(t[0])
             self.i_start = i0
@@ -1759,6 +1765,7 @@ class FitStep(Step):
     key = "fit"
     kind = "fit"
     overridable = True
+    holds_hand = True  # (--auto) an extra track the fit asks for starts where the last one ended
 
     def __init__(self, engine) -> None:
         super().__init__(engine)

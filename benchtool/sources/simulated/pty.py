@@ -34,7 +34,7 @@ class PtySimulator:
 
     def __init__(self, sensor: SimulatedADIS16405 | None = None, *, seed: int = 0, speed: float = 1.0,
                  chunk_s: float = 0.02, tx_buffer_s: float = 0.25, duration_s: float | None = None,
-                 max_hold_s: float = 1.0, **sensor_kw) -> None:
+                 max_hold_s: float = 30.0, keepalive_s: float = 0.5, **sensor_kw) -> None:
         if speed <= 0:
             raise ValueError("speed must be > 0")
         self.sensor = sensor if sensor is not None else SimulatedADIS16405(seed, **sensor_kw)
@@ -58,6 +58,7 @@ class PtySimulator:
         self.bytes_written = 0
         self.error: BaseException | None = None
         self.max_hold_s = float(max_hold_s)
+        self.keepalive_s = float(keepalive_s)
         self._hold: int | None = None  # sensor sample index the writer waits at (see hold_at)
         self.holds = 0  # holds reached (the writer waited at one)
         self.hold_timeouts = 0  # holds let go after max_hold_s
@@ -189,6 +190,7 @@ class PtySimulator:
         k_start = sen.samples
         final = False
         held_since = None  # wall time the writer reached the current hold
+        alive_at = 0.0  # wall time of the last keep-alive INFO frame while held
         while not self._stop.is_set():
             tick = time.monotonic()
             sim_s = (tick - wall0) * self.speed
@@ -201,11 +203,14 @@ class PtySimulator:
                     due = 0
                     k_start = sen.samples - int(sim_s * fs)  # the pace resumes from here: no burst
                     if held_since is None:
-                        held_since = tick
+                        held_since = alive_at = tick
                         self.holds += 1
                     elif tick - held_since > self.max_hold_s:
                         self._hold = None
                         self.hold_timeouts += 1
+                    elif tick - alive_at >= self.keepalive_s:
+                        alive_at = tick
+                        pending += sen.info_frame
                 else:
                     held_since = None
                     if hold is not None and not final:
