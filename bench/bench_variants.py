@@ -12,6 +12,11 @@ in the same run on the same samples); ``expect`` the ratio the fit's own covaria
 (:func:`expected_added_deg`), and a per-variant table aggregates over the seeds (RMS of the fitted
 and of the true errors, their ratio: a per-dump ratio is one of two random errors).
 
+A second held-out minute (``cont.``, reported beside the first, not instead of it): the same run of
+the unit continued right after the session (``held_out_motion(continued=True)``: its bias-wander
+state carried on, as when the calibrated unit goes straight to work), where the first is a later
+use of the unit (a fresh wander realisation).
+
 ``--decompose`` prints where the held-out error comes from: the true parameters with one group
 (bias, scale or cross) taken from the fit; ``floor`` the true K with the true bias at every sample
 (the wander and g-sensitivity included: what angle random walk alone leaves); ``static`` the true
@@ -66,10 +71,18 @@ class Row:
     # 'static' the true K with the bias a perfect estimator would read off the dump's static capture
     # (the true mean bias there: the calibration run's own wander included)
     parts: dict | None = None
+    # the second held-out minute: the same run of the unit right after the session (its bias-wander
+    # state carried on: sim.held_out_motion(continued=True)), fitted and true parameters
+    cont_fit_deg: float = float("nan")
+    cont_true_deg: float = float("nan")
 
     @property
     def ratio(self) -> float:
         return self.held_fit_deg / self.held_true_deg if self.held_true_deg > 0 else float("nan")
+
+    @property
+    def cont_ratio(self) -> float:
+        return self.cont_fit_deg / self.cont_true_deg if self.cont_true_deg > 0 else float("nan")
 
     @property
     def expected_ratio(self) -> float:
@@ -180,9 +193,13 @@ def run_one(variant: str, seed: int, workdir: Path, prior: str = PRIOR) -> Row:
     th_true = e.calibration_truth(float(np.mean(h.temp_c)))
     parts = decompose(h, r.theta, th_true, U, b_static)
     parts["added"] = expected_added_deg(h, th_true, r.covariance, U)
+    hc = sim.held_out_motion(ses, seed, continued=True)
+    bc_true = e.gyro_bias_dps + e.gyro_tempco_dps_per_c * (float(np.mean(hc.temp_c)) - sim.REFERENCE_TEMP_C)
+    cont_fit = attitude_error_rms_deg(hc, K_fit, b_fit, U)
+    cont_true = attitude_error_rms_deg(hc, e.gyro_matrix, bc_true)
     return Row(variant, seed, out.profile_path is not None and out.profile_path.exists(), "", fs, r.tracks_used,
                float(np.abs(z).max()), int((np.abs(z) >= 3).sum()), z, fit_err, true_err, prior_set_names(r),
-               time.perf_counter() - t0, parts)
+               time.perf_counter() - t0, parts, cont_fit, cont_true)
 
 
 def run(variants, seeds, workdir: Path, prior: str = PRIOR) -> list[Row]:
@@ -191,13 +208,15 @@ def run(variants, seeds, workdir: Path, prior: str = PRIOR) -> list[Row]:
 
 def table(rows: list[Row]) -> str:
     out = [f"{'variant':<15}{'seed':>5}{'rate Hz':>9}{'profile':>9}{'tracks':>7}{'max|err|/σ':>12}{'>3σ':>5}"
-           f"{'held-out fit °':>16}{'true °':>8}{'fit/true':>9}{'expect':>8}  prior-set"]
+           f"{'held-out fit °':>16}{'true °':>8}{'fit/true':>9}{'expect':>8}"
+           f"{'cont. fit °':>13}{'true °':>8}{'fit/true':>9}  prior-set"]
     for r in rows:
         if not r.profile:
             out.append(f"{r.variant:<15}{r.seed:>5}{r.rate_hz:>9.1f}{'no':>9}  {r.reason}")
             continue
         out.append(f"{r.variant:<15}{r.seed:>5}{r.rate_hz:>9.1f}{'yes':>9}{r.tracks_used:>7}{r.max_z:>12.2f}"
-                   f"{r.n_over3:>5}{r.held_fit_deg:>16.3f}{r.held_true_deg:>8.3f}{r.ratio:>9.2f}{r.expected_ratio:>8.2f}  "
+                   f"{r.n_over3:>5}{r.held_fit_deg:>16.3f}{r.held_true_deg:>8.3f}{r.ratio:>9.2f}{r.expected_ratio:>8.2f}"
+                   f"{r.cont_fit_deg:>13.3f}{r.cont_true_deg:>8.3f}{r.cont_ratio:>9.2f}  "
                    f"{', '.join(r.prior_set) or '-'}")
     ok = [r for r in rows if r.profile]
     Z = np.array([r.z for r in ok]) if ok else np.zeros((0, 12))
@@ -206,7 +225,9 @@ def table(rows: list[Row]) -> str:
     out.append(f"profiles {len(ok)}/{len(rows)}; parameters within 3σ: {within * 100:.1f} % of {Z.size} "
                f"(RMS |err|/σ {math.sqrt(float(np.mean(Z ** 2))) if Z.size else float('nan'):.2f}); "
                f"held-out fit/true: median {np.median([r.ratio for r in ok]):.2f}, max {max(r.ratio for r in ok):.2f}, "
-               f"within 1.3x: {sum(r.ratio <= 1.3 for r in ok)}/{len(ok)}")
+               f"within 1.3x: {sum(r.ratio <= 1.3 for r in ok)}/{len(ok)}; continued minute (the same run, its "
+               f"wander carried on): median {np.median([r.cont_ratio for r in ok]):.2f}, "
+               f"max {max(r.cont_ratio for r in ok):.2f}, within 1.3x: {sum(r.cont_ratio <= 1.3 for r in ok)}/{len(ok)}")
     dec = [r for r in ok if r.parts]
     if dec:
         b = [r.parts["bias"] / r.held_true_deg for r in dec]
@@ -231,20 +252,25 @@ def aggregate(rows: list[Row]) -> dict:
         t = math.sqrt(float(np.mean([r.held_true_deg ** 2 for r in ok])))
         add = [r.parts["added"] ** 2 for r in ok if r.parts and "added" in r.parts]
         exp = math.sqrt(1.0 + float(np.mean(add)) / t ** 2) if add else float("nan")
+        cf = math.sqrt(float(np.mean([r.cont_fit_deg ** 2 for r in ok])))
+        ct = math.sqrt(float(np.mean([r.cont_true_deg ** 2 for r in ok])))
         out[v] = {"n": len(ok), "fit_rms_deg": f, "true_rms_deg": t, "ratio": f / t,
                   "median": float(np.median([r.ratio for r in ok])), "expected": exp,
-                  "tracks": sorted({r.tracks_used for r in ok})}
+                  "tracks": sorted({r.tracks_used for r in ok}),
+                  "cont_fit_rms_deg": cf, "cont_true_rms_deg": ct, "cont_ratio": cf / ct if ct > 0 else float("nan"),
+                  "cont_median": float(np.median([r.cont_ratio for r in ok]))}
     return out
 
 
 def aggregate_table(rows: list[Row]) -> str:
     agg = aggregate(rows)
     out = [f"{'variant':<15}{'dumps':>6}{'tracks':>8}{'RMS fit °':>11}{'RMS true °':>12}{'fit/true':>10}"
-           f"{'median':>8}{'expect':>8}"]
+           f"{'median':>8}{'expect':>8}   continued: {'RMS fit °':>10}{'RMS true °':>12}{'fit/true':>10}{'median':>8}"]
     for v, a in agg.items():
         tr = "-".join(str(x) for x in (a["tracks"][0], a["tracks"][-1])) if len(a["tracks"]) > 1 else str(a["tracks"][0])
         out.append(f"{v:<15}{a['n']:>6}{tr:>8}{a['fit_rms_deg']:>11.3f}{a['true_rms_deg']:>12.3f}{a['ratio']:>10.2f}"
-                   f"{a['median']:>8.2f}{a['expected']:>8.2f}")
+                   f"{a['median']:>8.2f}{a['expected']:>8.2f}   {'':>11}{a['cont_fit_rms_deg']:>10.3f}"
+                   f"{a['cont_true_rms_deg']:>12.3f}{a['cont_ratio']:>10.2f}{a['cont_median']:>8.2f}")
     return "\n".join(out)
 
 

@@ -243,8 +243,10 @@ def test_replay_of_the_bare_dump_gives_the_sessions_profile(tmp_path, seed):
 
 
 # the unit variants a guided session meets (the session's shape is the procedure's and the hand's):
-# hard iron, other SMPL_PRD rates, a heater that stalls short, a slow warm-up; one seed each
-UNIT_VARIANTS = [("hard-iron", 1), ("rates", 2), ("rates", 4), ("stalled-heater", 1), ("warmup", 2)]
+# other SMPL_PRD rates, a slow warm-up, a gyro misaligned to the accelerometer inside the datasheet's
+# axis-to-frame figure, and the worst-case unit: all of hard iron to 100 mgauss, a heater stalling short
+# (33.14 °C), the misalignment, a slow warm-up and 102.4 Hz at once (its seed 3); one seed each
+UNIT_VARIANTS = [("rates", 2), ("rates", 4), ("warmup", 2), ("misaligned", 1), ("worst-case", 3)]
 
 
 @pytest.mark.parametrize("variant,seed", UNIT_VARIANTS)

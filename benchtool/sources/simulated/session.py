@@ -3,7 +3,8 @@ of the same unit."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import copy
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -25,6 +26,9 @@ class SimSession:
     truth: SimTruth
     info: adis.DeviceInfo
     step_bytes: list  # [(byte_start, byte_end)] per step, for writing events between bytes
+    # the sensor as the session left it (its clocks, temperature, noise and bias-wander state): a
+    # later stretch of the same run of the unit (:func:`held_out_motion` ``continued=True``)
+    sensor: SimulatedADIS16405 | None = field(default=None, repr=False, compare=False)
 
     @property
     def n_samples(self) -> int:
@@ -141,7 +145,7 @@ def simulate_session(seed: int = 0, tracks: int = 3, serial: str | None = None, 
         truth_steps.append(ts)
     truth = sim.truth()
     truth.steps = truth_steps
-    return SimSession(b"".join(pieces), steps, truth, sim.info, step_bytes)
+    return SimSession(b"".join(pieces), steps, truth, sim.info, step_bytes, sensor=sim)
 
 
 def _drop_frames(data: bytes, ends: np.ndarray, is_sample: np.ndarray, k_first: int, spans) -> tuple[bytes, int]:
@@ -186,12 +190,30 @@ class HeldOut:
 
 
 def held_out_motion(ses: SimSession, seed: int = 0, duration_s: float = 60.0, motion_s: float = 10.0,
-                    rest_s: float = 2.5) -> HeldOut:
+                    rest_s: float = 2.5, continued: bool = False) -> HeldOut:
     """``duration_s`` of hand motion (tracks of ``motion_s`` between ``rest_s`` rests, drawn from
     ``seed`` and the session's own seed, never those of the session) by the same unit as ``ses``:
     its error set, rate, range, field and heater, starting warm at the session's last temperature;
-    a fresh noise and bias-wander realisation (a later use of the unit)."""
+    a fresh noise and bias-wander realisation (a later use of the unit).
+
+    ``continued=True``: the same run of the unit instead, right after the session's last sample
+    (a copy of the sensor as the session left it: its attitude, temperature, clocks, and its noise
+    and bias-wander state carried on); the motion's profiles are still drawn from ``seed``, never
+    the session's."""
     tr = ses.truth
+    if continued:
+        if ses.sensor is None:
+            raise ValueError("continued=True needs the session's sensor (simulate_session keeps it)")
+        sen = copy.deepcopy(ses.sensor)
+        k0 = sen.samples
+        per = motion_s + 2 * rest_s
+        for j in range(max(1, int(round(duration_s / per)))):
+            sen.start_track(motion_s=motion_s, rest_s=rest_s, seed=tr.seed + 7919 * (int(seed) + 1) + 104729 * (j + 1))
+        n = sen.sample_at(sen.queue_end_s) - k0
+        data, _, _, truth = sen.read_frames(n, return_truth=True)
+        b = protocol.decode_bytes(data).batch
+        return HeldOut(np.asarray(b.t_s, float), np.asarray(b.gyro_dps, float), truth.quat, truth.temp_c,
+                       truth.rate_dps, truth.gyro_bias_dps + truth.gyro_g_dps, truth.gyro_wander_dps)
     sen = SimulatedADIS16405(tr.seed + 7919 * (int(seed) + 1), tr.errors, serial=tr.serial, range_dps=tr.range_dps,
                              smpl_prd=ses.info.smpl_prd, start_temp_c=float(ses.truth.steps[-1].get("temp_c_end", tr.target_temp_c))
                              if ses.truth.steps else tr.target_temp_c, target_temp_c=tr.target_temp_c,
