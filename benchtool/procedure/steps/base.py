@@ -16,6 +16,10 @@ class Step:
     from_edge = False  # --auto: starts at the sample where the previous step ended (Engine._goto)
     holds_hand = False  # --auto: the simulated hand waits for this step's decisions (Engine.hand_hold)
 
+    def __init_subclass__(cls, **kw) -> None:
+        super().__init_subclass__(**kw)
+        cls.kind = cls.__dict__.get("kind", cls.key)  # the events' step kind: the key unless the class says
+
     def __init__(self, engine) -> None:
         self.e = engine
         self.p = engine.p

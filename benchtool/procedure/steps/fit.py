@@ -25,7 +25,6 @@ def _thermal_fit(batch, steps):
 
 class FitStep(Step):
     key = "fit"
-    kind = "fit"
     overridable = True
     holds_hand = True  # (--auto) an extra track the fit asks for starts where the last one ended
 

@@ -18,13 +18,6 @@ from .still import StillStep
 
 class StaticStep(StillStep):
     key = "static"
-    kind = "static"
-
-    def duration_s(self) -> float:
-        return self.p.static.duration_s
-
-    def max_restarts_n(self) -> int:
-        return self.p.static.max_restarts
 
     def _start(self) -> None:
         super()._start()
