@@ -33,9 +33,8 @@ class SimFeed:
         if self.capture is not None:
             self.capture.samples = st.frames
         fs = self.sensor.sample_rate_hz
-        stats = LinkStats(port=self.port, status="streaming", bytes=self.bytes, frames=st.frames,
-                          info_frames=st.info_frames, crc_errors=st.crc_errors, dropped=st.dropped, stale=st.stale,
-                          alarm=st.alarm, saturated=st.saturated, rate_hz=fs, elapsed_s=st.frames / fs, idle_s=0.0)
+        stats = LinkStats(port=self.port, status="streaming", bytes=self.bytes, **st.frame_counts(), rate_hz=fs,
+                          elapsed_s=st.frames / fs, idle_s=0.0)
         self.updates += 1
         return SourceUpdate(dec.batch, list(dec.infos), list(dec.gaps), "streaming", stats)
 

@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-from ...sensors import adis16405 as adis
 from ..measure import MARGINAL, PASS, Measurement, first_failure
 from ..state import RUNNING
 from .base import Step
@@ -54,7 +53,7 @@ class ConnectStep(Step):
         info = e.info
         ms = self.ms
         ms.clear()
-        warn = adis.check_prod_id(info.prod_id)
+        warn = info.sensor.check_prod_id(info.prod_id)
         ok = info.prod_id == c.expected_prod_id
         ms.add(Measurement.verdict("prod_id", f"0x{info.prod_id:04X}", PASS if ok else MARGINAL, label="PROD_ID",
                                    note="" if ok else (warn or f"expected 0x{c.expected_prod_id:04X}")))
@@ -81,7 +80,7 @@ class ConnectStep(Step):
         if bad is not None:
             self.finish_fail(f"{bad.label}: {bad.value_text()} (limit {bad.limit_text()})", device=dev)
         else:
-            self.finish_ok(f"{adis.MODEL} on {e.source_label or 'the link'}: {rate:.1f} Hz, ±{rng} °/s", device=dev,
+            self.finish_ok(f"{info.sensor.name} on {e.source_label or 'the link'}: {rate:.1f} Hz, ±{rng} °/s", device=dev,
                            sample=i_end)
 
     def on_tick(self) -> None:
