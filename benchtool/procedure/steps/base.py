@@ -13,6 +13,8 @@ class Step:
     overridable = False
     interruptible = True
     max_auto_redos = 0
+    from_edge = False  # --auto: starts at the sample where the previous step ended (Engine._goto)
+    holds_hand = False  # --auto: the simulated hand waits for this step's decisions (Engine.hand_hold)
 
     def __init_subclass__(cls, **kw) -> None:
         super().__init_subclass__(**kw)
@@ -165,6 +167,8 @@ class Step:
         self.e.event("step_end", **fields)
 
     def finish_ok(self, message: str, sample: int | None = None, **kw) -> None:
+        if sample is not None or self.from_edge:
+            self.e.edge = int(self.e.n if sample is None else sample)  # the next step starts here
         self.outcome = worst(self.ms) if len(self.ms) else PASS
         self.status = DONE
         self.phase = ""

@@ -26,6 +26,7 @@ def _thermal_fit(batch, steps):
 class FitStep(Step):
     key = "fit"
     overridable = True
+    holds_hand = True  # (--auto) an extra track the fit asks for starts where the last one ended
 
     def __init__(self, engine) -> None:
         super().__init__(engine)
