@@ -530,11 +530,13 @@ def _grow_static(det: RestDetector, static: slice, settled: slice, steps: list, 
 
 
 def _grow_rests(det: RestDetector, span: slice, static: slice | None, tracks: list, noise: NoiseFloor,
-                min_rest_s: float, fs: float, track_rest_s: float = 3.0, min_static_s: float = 10.0) -> slice | None:
+                min_rest_s: float, fs: float, track_rest_s: float = 3.0, min_static_s: float = 10.0,
+                grow_static: bool = True) -> slice | None:
     """The tracks' rests grown, as a bare dump's (:func:`auto`), over the still stretch each lies in:
     a stretch shared by the end of one track and the start of the next is split in halves, the last
-    track's end rest runs to the end of its stretch, and the first track's start rest is the last
-    ``track_rest_s`` of the static capture's stretch (the static capture then ends there). Only the
+    track's end rest is the first ``track_rest_s`` of its stretch (at least its own), and the first
+    track's start rest is the last ``track_rest_s`` of the static capture's stretch (the static
+    capture then ends there; with ``grow_static`` it runs up to there). Only the
     outer edges move (a rest's edge at its motion stays), so the integration windows do not
     change. Returns the static capture (shortened when its tail became the first rest); the
     tracks are changed in place."""
@@ -560,17 +562,18 @@ def _grow_rests(det: RestDetector, span: slice, static: slice | None, tracks: li
             if ra.start < mid < rb.stop:
                 tracks[ka].rest_after = slice(ra.start, mid)
                 tracks[kb].rest_before = slice(mid, rb.stop)
-        elif sides == ["a"]:
+        elif sides == ["a"]:  # the last track's end rest: as auto, its first track_rest_s of the stretch
             ra = tracks[mem[0][1]].rest_after
-            tracks[mem[0][1]].rest_after = slice(ra.start, max(ra.stop, S.stop))
+            tracks[mem[0][1]].rest_after = slice(ra.start, max(ra.stop, min(S.stop, ra.start + rl)))
         elif sides == ["b"]:
             t = tracks[mem[0][1]]
             rb = t.rest_before
             if static is not None and S.start <= static.start < S.stop:
-                # the static capture's stretch: its last track_rest_s start the track (as auto does)
-                if rb.stop - rl - static.start >= int(round(min_static_s * fs)) and rb.stop - rl < rb.start:
+                # the static capture's stretch: its last track_rest_s start the track (as auto does);
+                # a grown static capture then runs up to them, however long the track's own rest
+                if rb.stop - rl - static.start >= int(round(min_static_s * fs)) and (grow_static or rb.stop - rl < rb.start):
                     t.rest_before = slice(rb.stop - rl, rb.stop)
-                    static = slice(static.start, min(static.stop, rb.stop - rl))
+                    static = slice(static.start, rb.stop - rl if grow_static else min(static.stop, rb.stop - rl))
             elif static is None or static.stop <= S.start:
                 t.rest_before = slice(min(rb.start, S.start), rb.stop)
     return static
@@ -700,7 +703,7 @@ def from_steps(batch: SampleBatch, steps: list[dict], target_temp_c: float = TAR
     static, noise = _static_from_steps(det, steps, statics, settled, n, min_rest_s, fs, notes, warnings)
     tracks, extra, all_rests = _tracks_from_steps(det, steps, n, noise, min_rest_s, fs, split_tracks)
     if extend_rests and tracks:
-        static = _grow_rests(det, span, static, tracks, noise, min_rest_s, fs)
+        static = _grow_rests(det, span, static, tracks, noise, min_rest_s, fs, grow_static=settled is not None)
     if static is not None:  # a still step the grown static capture took in serves once
         extra = [(nm, r) for nm, r in extra if r.stop <= static.start or r.start >= static.stop]
     off, sub = det.s0, det.sub
@@ -805,6 +808,12 @@ def auto(batch: SampleBatch, target_temp_c: float = TARGET_TEMP_C, temp_tol_c: f
                          "at the next rest")
     # a rest between two tracks is split in halves: the end of one, the start of the next
     tracks = _tracks_between(bounds, "track", sep="")
+    if tracks:  # the last track's end rest: its first track_rest_s, as the first one's start rest is
+        # the static capture's last (the still stretch after a guided session's last track runs on
+        # while its fit and save do: the session's own fit never saw it)
+        t = tracks[-1]
+        t.rest_after = slice(t.rest_after.start, min(t.rest_after.stop, t.rest_after.start + rl))
+        t.span = slice(t.span.start, t.rest_after.stop)
     if e0 < n:
         notes.append(f"data after {e0 / fs:.1f} s not used (temperature not settled at the target)")
     all_rests = rests[k0:]

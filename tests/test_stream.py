@@ -187,3 +187,105 @@ def test_noise_procedure_offers_long_runs_after_the_warmup():
     assert durations == {"1h": 3600.0, "3h": 10800.0, "overnight": 57600.0}
     with pytest.raises(Exception, match="offered: 1h, 3h, overnight"):
         procedure_for(ap.parse_args(base + ["--run", "5h"]))
+
+
+@pytest.fixture
+def narrow_phase(monkeypatch):
+    """The phase file as int16 (the running sum modulo 2^16) with the exact phase every 32
+    samples: a short capture then wraps thousands of times, small factors take the wrapped
+    differences and large ones the restored exact phase (the int32 file's branches, at scale)."""
+    monkeypatch.setattr(noise.streamed, "PHASE_DTYPE", np.int16)
+    monkeypatch.setattr(noise.streamed, "PHASE_CK", 32)
+
+
+def test_streamed_noise_through_a_wrapping_phase_equals_in_memory(session_dir, small_chunks, narrow_phase):
+    mem, st = _in_memory(session_dir), _streamed(session_dir)
+    k1, k2 = mem.pop("kalibr"), st.pop("kalibr")
+    for key, v in k1.items():
+        assert k2[key] == pytest.approx(v, rel=1e-9) if isinstance(v, float) else k2[key] == v
+    assert json.dumps(st, sort_keys=True) == json.dumps(mem, sort_keys=True)
+
+
+def test_wrapped_phase_gives_the_exact_sums(session_dir, small_chunks, monkeypatch):
+    """The ADEV of one axis from an int16 phase (wrapped differences, block sums restored from
+    the checkpoints) and with the large factors forced onto the restored exact phase equals the
+    int32 one bit for bit; the phase restores exactly and the bound holds."""
+    cap = capture.open_capture(session_dir)
+    sp, _ = noise.spill_capture(cap)
+    bound = noise.streamed._Phase.d2_bound
+    with sp:
+        i0, i1, _, _ = noise.static_range(cap, sp)
+        ms = noise.octave_m(i1 - i0 + 1)
+        out = {}
+        for case, dt, ck in (("int32", np.int32, 1 << 15), ("int16", np.int16, 32), ("forced", np.int16, 32)):
+            monkeypatch.setattr(noise.streamed, "PHASE_DTYPE", dt)
+            monkeypatch.setattr(noise.streamed, "PHASE_CK", ck)
+            if case == "forced":  # factors from 64 on: as if their bound reached the wrap limit
+                monkeypatch.setattr(noise.streamed._Phase, "d2_bound",
+                                    lambda self, m: self.lim if m >= 64 else bound(self, m))
+            for k in ("gx", "az"):
+                ph = noise.streamed._Phase(sp, k, i0, i1 - i0)
+                try:
+                    ad = noise.streamed._allan_streamed(ph, 1 / 819.2, ms, 1.0)
+                    if case != "forced":
+                        x = ph.exact(0, ph.read(0, np.empty(ph.n + 1, ph.dt)))
+                        y = sp.read(k, i0, i1).astype(np.int64)
+                        assert np.array_equal(x, np.concatenate(([0], np.cumsum(y))))
+                        for m in ms.tolist():
+                            d = x[2 * m:] - 2 * x[m:-m] + x[: x.shape[0] - 2 * m]
+                            assert np.abs(d).max() <= ph.d2_bound(m) < ph.lim
+                        if dt is np.int16:
+                            assert int(np.abs(x).max()) > ph.lim  # it did wrap
+                finally:
+                    ph.close()
+                out[case, k] = ad
+        for k in ("gx", "az"):
+            a = out["int32", k]
+            for case in ("int16", "forced"):
+                b = out[case, k]
+                assert np.array_equal(a.dev, b.dev) and np.array_equal(a.alpha, b.alpha) and np.array_equal(a.lo, b.lo)
+
+
+def test_report_of_a_long_capture_streams_its_static_step_and_session(session_dir, monkeypatch, tmp_path):
+    """A session whose static step outlasts what the fit reads: the report fits the trimmed batch
+    (as replay does) and draws the noise, Fig. 1 and the temperature from a spill of the whole
+    capture: the same envelopes and temperatures as the whole batch in memory, the noise of
+    ``benchtool noise``."""
+    from benchtool import replay
+    from benchtool.report import data as rdata
+    from benchtool.report.api import make_report
+
+    monkeypatch.setattr(replay, "REPLAY_STATIC_MAX_S", 30.0)
+    rep = make_report(session_dir, figures=True)
+    assert "the fit reads its last 30 s" in rep.html
+    # the same session, in memory
+    cap = capture.open_capture(session_dir)
+    b = cap.decoded.batch
+    t = (b.t_us - b.t_us[0]).astype(float) * 1e-6
+    T = b.temp_c.astype(float)
+    S = rdata._Session(capture.open_capture(session_dir), "3d", None, None)
+    assert S.long is not None and S.n < S.n_total == len(b)
+    tl = S.temp_long
+    k = max(1, int(round(S.fs)))
+    assert (tl["start_c"], tl["end_c"], tl["min_c"], tl["max_c"]) == (T[:k].mean(), T[-k:].mean(), T.min(), T.max())
+    X, Y = rdata.envelope(t, T, rdata.NCOLS)
+    assert np.array_equal(X, tl["X"], equal_nan=True) and np.array_equal(Y, tl["Y"], equal_nan=True)
+    xm, ym = rdata.envelope(t, T, min(rdata.NCOLS // 3, max(20, int(t[-1]))), mean=True)
+    assert np.array_equal(xm, tl["xm"], equal_nan=True)
+    np.testing.assert_allclose(tl["ym"], ym, rtol=1e-12)
+    # Fig. 1 over the whole static step
+    sp, _ = noise.spill_capture(cap)
+    with sp:
+        i0, i1, _, _ = noise.static_range(cap, sp)
+    part = b[i0:i1]
+    ts = (part.t_us - part.t_us[0]).astype(float) * 1e-6
+    env = S.static_env
+    assert env["n"] == i1 - i0 and env["length_s"] == ts[-1]
+    for i in range(3):
+        X, Y = rdata.envelope(ts, part.gyro_dps[:, i], rdata.NCOLS)
+        assert np.array_equal(X, env["X"], equal_nan=True) and np.array_equal(Y, env["Y"][:, i], equal_nan=True)
+    # the noise is benchtool noise's
+    st = noise.noise_report_streamed(capture.open_capture(session_dir), source=str(session_dir),
+                                     warnings=list(cap.warnings))
+    assert json.dumps(S.noise_rep, sort_keys=True) == json.dumps(st, sort_keys=True)
+    assert [f.filename for f in rep.figures if f.png is None] == []

@@ -41,9 +41,12 @@ class ConnectStep(Step):
         self.progress = min(1.0, span / need) if need > 0 else 1.0
         self.message = f"{n} samples received" + ("" if e.info is not None else "; waiting for an INFO frame")
         if span >= need and e.info is not None and n >= 2:
-            self._evaluate(span, n)
+            # measured up to the first sample at measure_s (not the end of the batch that carried
+            # it): the connect step ends at a sample the data define
+            i_end = min(e.n, max(self.i_start + 2, e.index_at_time(self.t0_us + need * 1e6, self.i_start) + 1))
+            self._evaluate((e.t_us_at(i_end - 1) - self.t0_us) * 1e-6, i_end - self.i_start, i_end)
 
-    def _evaluate(self, span: float, n: int) -> None:
+    def _evaluate(self, span: float, n: int, i_end: int | None = None) -> None:
         e = self.e
         c = self.p.connect
         lim = c.limits
@@ -60,7 +63,7 @@ class ConnectStep(Step):
                                    note="" if rng == c.expected_range_dps else
                                    f"the procedure's limits assume ±{c.expected_range_dps} °/s"))
         ms.add(Measurement.info("firmware", info.firmware or "(none)", label="bridge firmware"))
-        dropped = e.dropped - self.dropped0
+        dropped = e.dropped - self.dropped0 if i_end is None else e.dropped_between(self.i_start, i_end - 1)
         rate = (n - 1 + dropped) / span
         nominal = float(info.nominal_rate_hz)
         ms.add(Measurement.info("nominal_rate_hz", nominal, "Hz", label="nominal rate", fmt=".1f"))
@@ -77,7 +80,8 @@ class ConnectStep(Step):
         if bad is not None:
             self.finish_fail(f"{bad.label}: {bad.value_text()} (limit {bad.limit_text()})", device=dev)
         else:
-            self.finish_ok(f"{info.sensor.name} on {e.source_label or 'the link'}: {rate:.1f} Hz, ±{rng} °/s", device=dev)
+            self.finish_ok(f"{info.sensor.name} on {e.source_label or 'the link'}: {rate:.1f} Hz, ±{rng} °/s", device=dev,
+                           sample=i_end)
 
     def on_tick(self) -> None:
         if self.status != RUNNING:

@@ -22,7 +22,7 @@ class IdentifyStep(Step):
         e = self.e
         self.attempt += 1
         self.ms.clear()
-        self.open_event("identify", e.n)
+        self.open_event("identify", e.edge if e.auto and e.edge is not None else e.n)
         given = e.serial_given
         bridge = (e.info.serial if e.info is not None else "") or ""
         self.status = INPUT

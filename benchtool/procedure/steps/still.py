@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 from ..state import RUNNING
@@ -16,6 +18,8 @@ class StillStep(Step):
 
     overridable = True
     max_auto_redos = 1
+    from_edge = True
+    holds_hand = True
 
     def duration_s(self) -> float:
         """The capture's length: the ``duration_s`` of the procedure's section of this step."""
@@ -77,6 +81,11 @@ class StillStep(Step):
             self.i_start = i0
             self.t0_us = e.t_us_at(i0)
             self.open_event(self.key, i0, attempt=self.attempt, restart=self.restarts)
+            # (--auto, simulated hand) the sensor waits just past this step's end, for the step after
+            # it to begin at a defined sample (a track: the hand starts there); from the nominal
+            # rate, with room for the clocks' tolerance
+            rate = float(e.info.nominal_rate_hz) if e.info is not None else e.fs
+            e.hand_hold(i0 + int(math.ceil(self.duration_s() * rate * 1.01)) + 8)
         a = max(i0, self.i_start)
         b = e.batch(a, i1)
         t_end = self.t0_us + self.duration_s() * 1e6
@@ -112,6 +121,7 @@ class StillStep(Step):
         """The still samples of this attempt as they arrive (a hook: the static step's live Allan)."""
 
     def _motion(self, reason: str) -> None:
+        self.e.hand_release()  # the step waits for the sensor to be still again: let it stream
         self.restarts += 1
         msg = f"motion detected ({reason})"
         self.close_open_event("redo", msg)

@@ -13,6 +13,7 @@ from .monitor import StillMonitor
 
 
 class TracksStep(Step):
+    holds_hand = True
     key = "tracks"
     kind = "track"
 

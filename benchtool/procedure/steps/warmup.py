@@ -16,7 +16,10 @@ class WarmupStep(Step):
     key = "warmup"
     overridable = True
     interruptible = False
+    from_edge = True
+    holds_hand = True
     BIN_S = 0.5
+    LOOKAHEAD_S = 3.0
 
     def __init__(self, engine) -> None:
         super().__init__(engine)
@@ -74,9 +77,9 @@ class WarmupStep(Step):
     def _close_points(self) -> None:
         pass
 
-    def _record_step(self) -> None:
+    def _record_step(self, i_end: int | None = None) -> None:
         if self.i_start is not None:
-            self.e.warmup_step = an.step_dict("warmup", "warmup", self.i_start, self.e.n)
+            self.e.warmup_step = an.step_dict("warmup", "warmup", self.i_start, self.e.n if i_end is None else i_end)
 
     def on_data(self, i0: int, i1: int) -> None:
         if self.status not in (RUNNING, FAILED):
@@ -85,18 +88,24 @@ class WarmupStep(Step):
         b = e.batch(i0, i1)
         t = (b.t_us - e.t_first_us) * 1e-6
         T = b.temp_c.astype(float)
+        # (--auto, simulated hand) the sensor streams at most LOOKAHEAD_S past what the session has
+        # judged: when the warm-up ends, the static step's hold (at its end) is still ahead of it
+        rate = float(e.info.nominal_rate_hz) if e.info is not None else e.fs
+        e.hand_hold(i1 + int(self.LOOKAHEAD_S * rate))
         if self.t_begin is None:
             self.t_begin = float(t[0])
             self.i_start = i0
             self.T0 = float(T[: min(len(T), 200)].mean())
             self.open_event("warmup", i0, attempt=self.attempt)
         keys = np.floor((t - self.t_begin) / self.BIN_S).astype(np.int64)
-        # the partial bin carried over, then complete bins
+        # the partial bin carried over, then complete bins; judged as each bin completes, at the
+        # bin's end (its last sample + 1): the step ends at a sample the data define, whatever
+        # the batches
         starts = np.flatnonzero(np.diff(keys, prepend=keys[0] - 1))
         sums = np.add.reduceat(T, starts)
         cnts = np.diff(np.append(starts, len(T)))
         ks = keys[starts]
-        for k, s, c in zip(ks.tolist(), sums.tolist(), cnts.tolist()):
+        for k, s, c, j in zip(ks.tolist(), sums.tolist(), cnts.tolist(), starts.tolist()):
             if self._pk is None or k == self._pk:
                 self._pk = k
                 self._ps += s
@@ -104,8 +113,11 @@ class WarmupStep(Step):
             else:
                 self.pts_t.append(self.t_begin + (self._pk + 0.5) * self.BIN_S)
                 self.pts_T.append(self._ps / self._pn)
+                t_end = self.t_begin + (self._pk + 1) * self.BIN_S
                 self._pk, self._ps, self._pn = k, s, c
-        self._evaluate(float(t[-1]), i1)
+                self._evaluate(t_end, i0 + j)
+                if self.status not in (RUNNING, FAILED):
+                    return
 
     def judging_window_s(self) -> float:
         """The window the slope is judged over: the procedure's, but at least long enough that
@@ -181,7 +193,7 @@ class WarmupStep(Step):
         if in_band and steady:
             self.ms.add(m_T)
             self.ms.add(m_s)
-            self._record_step()
+            self._record_step(i1)
             self.e.update_meta(warmup={"temperature_c": T_now, "slope_c_per_min": slope, "elapsed_s": elapsed,
                                        "judged_over_s": win})
             self.finish_ok(f"Stable at {T_now:.2f} °C ({slope:+.3f} °C/min over {win:.0f} s) after {elapsed:.0f} s. "
@@ -194,7 +206,7 @@ class WarmupStep(Step):
                                             note=f"heater stalled {abs(gap):.2f} °C {'below' if gap < 0 else 'above'} "
                                                  f"the {tgt:g} °C target"))
             self.ms.add(m_s)
-            self._record_step()
+            self._record_step(i1)
             text = (f"The heater stalled at {T_now:.2f} °C, {abs(gap):.2f} °C {'short of' if gap < 0 else 'above'} "
                     f"the {tgt:g} °C target (no change over {stall:.0f} s): going on at {T_now:.2f} °C; "
                     "the profile records that temperature.")
