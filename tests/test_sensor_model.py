@@ -122,3 +122,34 @@ def test_a_second_model_through_simulate_decode_replay_to_a_profile(fake, tmp_pa
     assert np.all(np.abs(z_bias) < 3.5) and np.all(np.abs(z_scale) < 3.5), (z_bias, z_scale)
     assert fit.residual_after_deg < fit.residual_before_deg / 3
     assert abs(fit.temperature_c - 34.0) < 0.5
+
+
+def test_a_guided_session_on_a_second_model_uses_its_facts(fake, tmp_path):
+    """The engine takes its model from the INFO frame: the warm-up's judging window and band
+    hysteresis use the fake's TEMP_OUT step (0.07 °C, not the ADIS16405's 0.14 °C), and an empty
+    read of the session's store has the fake's burst length."""
+    from benchtool.capture import CaptureWriter
+    from benchtool.procedure import Engine, SimFeed, SimulatedHand, load_procedure
+    from benchtool.procedure.definition import default_procedure_path
+    from benchtool.sources.simulated import SimulatedADIS16405
+
+    proc = load_procedure(default_procedure_path())
+    sen = SimulatedADIS16405(5, model=fake, range_dps=450, serial="FAKE-00005")
+    cw = CaptureWriter(tmp_path / "cap")
+    eng = Engine(proc, cw, profiles_dir=tmp_path / "profiles", hand=SimulatedHand(sen), auto=True,
+                 emit_interval_s=0.0)
+    assert eng.sensor_model is sensors.get(None)  # before any INFO frame: the default model
+    SimFeed(sen, cw).run(eng, until=lambda e: e.step("connect").status in ("done", "failed"), max_s=30)
+    try:
+        assert eng.step("connect").status == "done"
+        assert eng.sensor_model is fake
+        w = proc.warmup
+        lim = w.limits["slope_c_per_min"]
+        hi = min(abs(x) for x in (lim.low, lim.high) if x is not None)
+        expect = max(w.stability_window_s, 1.5 * fake.temp_c_per_lsb / (hi / 60.0))
+        assert fake.temp_c_per_lsb != adis.TEMP_C_PER_LSB
+        assert eng.step("warmup").judging_window_s() == pytest.approx(expect)
+        assert eng.batch(0, 0).words.shape[1] == fake.n_words
+    finally:
+        eng.handle_command("abort")
+        cw.close()

@@ -11,6 +11,7 @@ import bisect
 import numpy as np
 
 from .. import BenchtoolError
+from .. import sensors
 from ..batch import SampleBatch
 
 _NO_INDEX = np.zeros(0, np.int64)  # stored chunks hold no index: batch() makes it
@@ -22,6 +23,13 @@ class SampleStore:
     static step releases its head (:meth:`release`): its statistics are accumulated while it
     records and the fit reads its last REPLAY_STATIC_MAX_S, as replay does. (The engine's
     ``info`` and ``gyro_range_dps`` give the nominal rate and the empty batch's scale.)"""
+
+    @property
+    def sensor_model(self):
+        """The session's sensor model: the one its INFO frame's PROD_ID names (the default model
+        before the first INFO frame)."""
+        info = getattr(self, "info", None)
+        return info.sensor if info is not None else sensors.get(None)
 
     def _init_store(self) -> None:
         self.n = 0
@@ -127,7 +135,9 @@ class SampleStore:
         stop = self.n if stop is None else min(int(stop), self.n)
         start = max(0, int(start))
         if stop <= start or not self._chunks:
-            b = SampleBatch.empty(adis_lsb(self.gyro_range_dps), self.gyro_range_dps)
+            sen = self.sensor_model
+            b = SampleBatch.empty(sen.gyro_dps_per_lsb.get(int(self.gyro_range_dps), 0.05), self.gyro_range_dps,
+                                  sensor=sen)
             return b
         if self.released:
             self._check_held(start, stop)
@@ -181,8 +191,3 @@ class SampleStore:
         b = self.batch(start, stop)
         return start + int(np.searchsorted(b.t_us, t_us))
 
-
-def adis_lsb(range_dps: float) -> float:
-    from ..sensors import adis16405 as adis
-
-    return adis.GYRO_DPS_PER_LSB.get(int(range_dps), 0.05)

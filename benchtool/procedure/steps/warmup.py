@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from ...sensors import adis16405 as adis
 from .. import analysis as an
 from ..measure import FAIL, INFO, MARGINAL, Limit, Measurement
 from ..state import FAILED, RUNNING
@@ -129,7 +128,7 @@ class WarmupStep(Step):
         if lim is not None:
             bounds = [abs(x) for x in (lim.low, lim.high) if x is not None]
             hi = min(bounds) if bounds else None
-        need = 1.5 * adis.TEMP_C_PER_LSB / (hi / 60.0) if hi else 0.0
+        need = 1.5 * self.e.sensor_model.temp_c_per_lsb / (hi / 60.0) if hi else 0.0
         return max(w.stability_window_s, need)
 
     def _band(self, T: float) -> bool:
@@ -138,7 +137,7 @@ class WarmupStep(Step):
         lim = self.p.warmup.limits.get("temperature_c")
         if lim is None:
             return True
-        h = 0.5 * adis.TEMP_C_PER_LSB
+        h = 0.5 * self.e.sensor_model.temp_c_per_lsb
         sh = (lambda x, d: None if x is None else x + d)  # noqa: E731
         if self._in_band:
             wide = Limit(sh(lim.low, -h), sh(lim.high, h))
@@ -189,7 +188,7 @@ class WarmupStep(Step):
         steady = m_s.outcome != FAIL
         if in_band and m_T.outcome == FAIL:  # inside the hysteresis: not a failure
             m_T = Measurement.verdict("temperature_c", m_T.value_text(), MARGINAL, label="temperature",
-                                      note=f"within half a TEMP_OUT step ({adis.TEMP_C_PER_LSB:g} °C) of the band")
+                                      note=f"within half a TEMP_OUT step ({self.e.sensor_model.temp_c_per_lsb:g} °C) of the band")
         if in_band and steady:
             self.ms.add(m_T)
             self.ms.add(m_s)
@@ -250,7 +249,7 @@ class WarmupStep(Step):
         f = self._fit(t_now, sw)
         if f is None:
             return None
-        if abs(f[1] / 60.0 * sw) <= adis.TEMP_C_PER_LSB:
+        if abs(f[1] / 60.0 * sw) <= self.e.sensor_model.temp_c_per_lsb:
             return sw
         return None
 
