@@ -13,9 +13,13 @@ AXES = ("x", "y", "z")
 
 
 def fit_for_report(batch, steps) -> tuple[fth.ThermalModel | None, str]:
-    """(model, why not): the capture's own thermal fit, or the reason there is none."""
+    """(model, why not): the capture's own thermal fit, or the reason there is none. A session's
+    fit takes its still steps only (:data:`benchtool.thermal.STILL_KINDS`), as replay's does, so
+    the figure draws the model the profile gets (a track's still ends are not a warm-up's blocks)."""
+    from .thermal import STILL_KINDS
+
     try:
-        return fth.fit_batch(batch, steps=steps), ""
+        return fth.fit_batch(batch, steps=steps, kinds=STILL_KINDS if steps else None), ""
     except BenchtoolError as e:
         return None, str(e)
     except (np.linalg.LinAlgError, ValueError) as e:  # as replay's thermal.fit_own: the report still draws

@@ -271,3 +271,24 @@ def test_the_correction_uses_the_fitted_lag():
     at_die = pr.correct_rates(p, w, temp_c=T_read + 0.08)
     np.testing.assert_allclose(with_lag[100:-100], at_die[100:-100], atol=1e-9)
     assert np.abs(with_lag - pr.correct_rates(p, w, temp_c=T_read)).max() > 5e-4  # 0.08 °C x 0.01 °/s/°C
+
+
+def test_the_reports_bias_temperature_figure_draws_the_model_replay_saves(tmp_path):
+    """A session's report fits bias(T) from the same still steps as replay's profile (the warm-up,
+    static and rests), not from the whole capture: its figure is the saved model."""
+    from benchtool import report_thermal, thermal
+    from benchtool.capture import open_capture, steps_from_events
+    from benchtool.replay import usable_steps
+
+    ses = simulate_session(4, warmup_s=240.0, static_s=10.0, nominal_rate_hz=51.2)
+    write_simulated(ses, tmp_path / "cap", 4)
+    cap = open_capture(tmp_path / "cap")
+    dc = cap.decoded
+    steps = usable_steps(steps_from_events(cap.events), dc.stats.frames, cap.warnings)
+    saved, _, _ = thermal.fit_own(dc.batch, steps)
+    drawn, why = report_thermal.fit_for_report(dc.batch, steps)
+    assert saved is not None and drawn is not None, why
+    bias_part = lambda m: {k: v for k, v in m.to_section().items() if not k.startswith("scale")}  # noqa: E731
+    assert bias_part(drawn) == bias_part(saved)  # the saved one also carries its scale(T) note
+    whole = fth.fit_batch(dc.batch, steps=steps)  # every step's still blocks, the tracks' ends too
+    assert bias_part(whole) != bias_part(saved)
