@@ -38,7 +38,7 @@ class SampleBatch:
     seq: np.ndarray  # (N,) uint16, as sent
     t_us: np.ndarray  # (N,) int64, bridge clock unwrapped (µs), never the nominal rate
     words: np.ndarray  # (N, 12) uint16 burst words as read from the sensor, flags included
-    gyro_dps_per_lsb: float = _LSB_UNITS.gyro_dps_per_lsb[300]
+    gyro_dps_per_lsb: float = _LSB_UNITS.gyro_lsb_dps()
     gyro_range_dps: float = 300.0
     # Position of each sample in the stream's sample-frame count (0-based), for event bookkeeping.
     index: np.ndarray | None = None
@@ -217,7 +217,7 @@ class SampleBatch:
         words = _LSB_UNITS.fresh_words(n)
         seq = (np.arange(n, dtype=np.int64) & 0xFFFF).astype(np.uint16)
         t_us = np.rint(t * 1e6).astype(np.int64)
-        return cls(seq, t_us, words, _LSB_UNITS.gyro_dps_per_lsb[300], float(gyro_range_dps),
+        return cls(seq, t_us, words, _LSB_UNITS.gyro_lsb_dps(), float(gyro_range_dps),
                    np.arange(n, dtype=np.int64), phys=phys)
 
     def _phys_slice(self, sl) -> dict | None:

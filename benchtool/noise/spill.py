@@ -30,8 +30,8 @@ class Spill:
         self.dtype["dt"] = np.int32
         self.n = 0
         self.sensor = sensors.default()  # the model of the words spilled (the first batch's)
-        self.gyro_dps_per_lsb = self.sensor.gyro_dps_per_lsb[300]
-        self.gyro_range_dps = 300.0
+        self.gyro_dps_per_lsb = self.sensor.gyro_lsb_dps()
+        self.gyro_range_dps = float(self.sensor.default_range_dps)
         self._last_t = None
 
     def add(self, b: SampleBatch) -> None:

@@ -136,7 +136,7 @@ class SampleStore:
         start = max(0, int(start))
         if stop <= start or not self._chunks:
             sen = self.sensor_model
-            b = SampleBatch.empty(sen.gyro_dps_per_lsb.get(int(self.gyro_range_dps), 0.05), self.gyro_range_dps,
+            b = SampleBatch.empty(sen.gyro_lsb_dps(self.gyro_range_dps), self.gyro_range_dps,
                                   sensor=sen)
             return b
         if self.released:

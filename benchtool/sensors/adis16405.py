@@ -151,11 +151,6 @@ temp_c_to_lsb = SENSOR.temp_c_to_lsb
 offset_register_bits = SENSOR.offset_register_bits
 
 
-def adis_lsb(range_dps: float) -> float:
-    """The gyro's °/s per LSB at ``range_dps`` (±300 °/s's 0.05 for a range the part has not)."""
-    return GYRO_DPS_PER_LSB.get(int(range_dps), 0.05)
-
-
 def gyro_off_dps_per_lsb(range_dps: int = 300) -> float:
     """Weight of one XGYRO_OFF count: a quarter of the gyro output's LSB at the current range."""
     return SENSOR.gyro_off_dps_per_lsb(range_dps)

@@ -223,6 +223,13 @@ class SensorModel:
     def default_range_dps(self) -> int:
         return max(self.gyro_dps_per_lsb)
 
+    def gyro_lsb_dps(self, range_dps: float | None = None) -> float:
+        """The gyro's °/s per LSB at ``range_dps`` (the default range's for None or a range the
+        part has not)."""
+        lsb = self.gyro_dps_per_lsb
+        return lsb.get(int(range_dps), lsb[self.default_range_dps]) if range_dps is not None \
+            else lsb[self.default_range_dps]
+
     @property
     def default_info(self) -> "DeviceInfo":
         return DeviceInfo(self.product_id, self.default_smpl_prd, self.default_sens_avg, self.default_msc_ctrl)
