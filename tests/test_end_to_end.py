@@ -13,6 +13,9 @@ from benchtool.sources.serial_source import SerialSource
 from benchtool.sources.simulated import PtySimulator, SimulatedADIS16405, queue_plan, session_plan
 
 
+HANG_S = 120.0
+
+
 def test_pty_stream_record_replay(tmp_path):
     sensor = SimulatedADIS16405(5, ambient_c=34.0, start_temp_c=34.0)
     plan = session_plan(3, warmup_s=1.0, static_s=20.0, attitude_s=2.0, final_s=2.0)
@@ -21,15 +24,17 @@ def test_pty_stream_record_replay(tmp_path):
     cap_dir = tmp_path / "session"
     cw = CaptureWriter(cap_dir, metadata={"procedure": "end-to-end test", "source": "pty"})
     updates = []
-    # a bridge with 2 s of transmit buffer (at 20x): the chain under test is record -> replay, and a
-    # host stalled by a loaded machine must not turn into dropped frames here (drops are tested in
-    # test_simulated and the dropouts variant)
-    with PtySimulator(sensor, speed=20.0, duration_s=end_s, tx_buffer_s=2.0) as sim:
+    # a bridge with 5 s of transmit buffer (at 20x, as SimBench's time-compressed bridges): the chain
+    # under test is record -> replay, and a host stalled by a loaded machine must not turn into
+    # dropped frames here (drops are tested in test_simulated and the dropouts variant)
+    with PtySimulator(sensor, speed=20.0, duration_s=end_s, tx_buffer_s=5.0) as sim:
         src = SerialSource(sim.port, capture_writer=cw, on_batch=updates.append)
         src.start()
         sim.start()
-        assert sim.wait(timeout=60), "the simulated stream did not finish"
-        deadline = time.monotonic() + 5
+        # waited on the stream's end and then on the reader having every frame sent (the bounds only
+        # catch a hang: a loaded machine takes longer, it does not lose frames)
+        assert sim.wait(timeout=HANG_S), "the simulated stream did not finish"
+        deadline = time.monotonic() + HANG_S
         while src.stats().frames < sim.samples_sent and time.monotonic() < deadline:
             time.sleep(0.05)
         src.stop()

@@ -245,21 +245,26 @@ def test_list_ports(monkeypatch):
 
 # --- the record command ----------------------------------------------------------------------
 
+HANG_S = 60.0  # bounds a real hang only: the feeders below wait on the recorder's state, not the clock
+
+
 def test_cli_record(pty_dev, tmp_path, capsys):
     data, _, _ = sample_frames(1600)
     blob = protocol.encode_info(INFO) + data
+    out = tmp_path / "rec"
 
     def feed():
-        time.sleep(0.1)
+        # the bridge starts sending once the recorder has the port open (it opens it before it
+        # creates the capture directory); then all of it at once, in pieces (no fixed sleeps: the
+        # whole 1600 frames are in well within the duration however busy the machine)
+        wait_for(lambda: out.is_dir(), HANG_S)
         for i in range(0, len(blob), 200 * FRAME):
             pty_dev.write(blob[i:i + 200 * FRAME])
-            time.sleep(0.05)
 
     th = threading.Thread(target=feed, daemon=True)
     th.start()
-    out = tmp_path / "rec"
-    rc = main(["record", pty_dev.name, str(out), "--duration", "1.5", "--serial", "UNIT-7"])
-    th.join(5)
+    rc = main(["record", pty_dev.name, str(out), "--duration", "3", "--serial", "UNIT-7"])
+    th.join(HANG_S)
     assert rc == 0
     o = capsys.readouterr().out
     assert "frames" in o and " Hz" in o and "outcome pass" in o and "1600 samples" in o
@@ -271,18 +276,20 @@ def test_cli_record(pty_dev, tmp_path, capsys):
 
 def test_cli_record_disconnect_is_an_error_with_capture_kept(pty_dev, tmp_path, capsys):
     data, _, _ = sample_frames(400)
+    out = tmp_path / "rec"
+    closed = []
 
     def feed():
-        time.sleep(0.2)
+        wait_for(lambda: out.is_dir(), HANG_S)  # the recorder has the port open
         pty_dev.write(data)
-        time.sleep(0.3)
+        # unplugged once the recorder has every byte on disk (waited on, not a fixed time)
+        wait_for(lambda: (out / "raw.bin").is_file() and (out / "raw.bin").stat().st_size >= len(data), HANG_S)
+        closed.append(time.monotonic())
         pty_dev.close()
 
     threading.Thread(target=feed, daemon=True).start()
-    out = tmp_path / "rec"
-    t0 = time.monotonic()
     rc = main(["record", pty_dev.name, str(out)])
-    assert rc == 2 and time.monotonic() - t0 < 3.0
+    assert rc == 2 and closed and time.monotonic() - closed[0] < 3.0  # the end seen at once, not a timeout
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "disconnected" in err and pty_dev.name in err and str(out) in err
     assert (out / "raw.bin").read_bytes() == data

@@ -45,13 +45,21 @@ async def press(pilot, key: str) -> None:
     await pilot.pause(0.02)
 
 
-async def wait_for(pilot, cond, timeout: float = 30.0) -> bool:
+HANG_S = 60.0  # bounds a real hang only: every wait below is on a state, not on the wall clock
+
+
+async def wait_for(pilot, cond, timeout: float = HANG_S) -> bool:
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
         if cond():
             return True
         await pilot.pause(0.03)
     return cond()
+
+
+async def wait_on(pilot, cond, what: str, timeout: float = HANG_S) -> None:
+    """Wait for ``cond`` (a state of the app or the engine); fail naming ``what`` after a hang."""
+    assert await wait_for(pilot, cond, timeout), f"{what}: not within {timeout:g} s"
 
 
 def screen_text(app) -> str:
@@ -66,14 +74,22 @@ def live_session(tmp_path, *, seed=1, plan=(), **sections):
     return eng, bench, SessionApp(eng, simulated=True, speed=SPEED)
 
 
-async def operate(pilot, eng, *, stop=None, on_failed=None, timeout: float = 60.0) -> None:
+async def operate(pilot, eng, *, stop=None, on_failed=None, timeout: float = 1800.0) -> None:
     """The operator: Enter when a step is done, Space when a track is ready; ``on_failed`` decides
-    at a failed step (default: r); returns when ``stop(state)`` or the session ends."""
+    at a failed step (default: r); returns when ``stop(state)`` or the session ends. A hang is the
+    session's sample time standing still for HANG_S (a loaded machine only slows it down);
+    ``timeout`` caps the whole."""
     t0 = time.monotonic()
     last = None
+    progress = (None, t0)  # (sample time, when it last moved)
     while time.monotonic() - t0 < timeout:
         await pilot.pause(0.03)
         st = eng.latest
+        now = time.monotonic()
+        if st is None or st.sample_time_s != progress[0]:
+            progress = (st and st.sample_time_s, now)
+        elif now - progress[1] > HANG_S:
+            raise AssertionError(f"the session stood still for {HANG_S:g} s at {st.step} {st.status}: {st.message}")
         if st is None:
             continue
         if st.finished or (stop is not None and stop(st)):
@@ -112,9 +128,9 @@ def test_whole_session_with_a_rejected_track_redone(tmp_path):
 
     async def run():
         async with app.run_test(size=SIZE) as pilot:
-            await operate(pilot, eng, on_failed=on_failed, timeout=240)  # 8 tracks
+            await operate(pilot, eng, on_failed=on_failed)  # 8 tracks
             assert eng.finished.is_set()
-            await wait_for(pilot, lambda: "SESSION PASS" in screen_text(app), 5)
+            await wait_on(pilot, lambda: "SESSION PASS" in screen_text(app), "the end screen")
             seen["end"] = screen_text(app)
             await press(pilot, "enter")  # quit
             await pilot.pause(0.1)
@@ -142,22 +158,27 @@ def test_whole_session_with_a_rejected_track_redone(tmp_path):
 
 
 def test_quit_asks_first_then_aborts_keeping_the_capture(tmp_path):
-    eng, bench, app = live_session(tmp_path, seed=2)
+    # a warm-up that cannot pass while the test asks and answers (an hour's stability window): the
+    # abort lands in it however slowly a loaded machine runs the dialogue (at 20x the default
+    # criterion passed in 3 s of wall time)
+    eng, bench, app = live_session(tmp_path, seed=2, warmup={"stability_window_s": 3600.0})
 
     async def run():
         async with app.run_test(size=SIZE) as pilot:
             await operate(pilot, eng, stop=lambda st: st.step == "warmup")
             await press(pilot, "q")
-            await wait_for(pilot, lambda: isinstance(app.screen, ConfirmScreen), 5)
-            assert "Abort the session?" in screen_text(app) and "kept" in screen_text(app)
+            # the question on screen (the screen pushed, then drawn: each waited on, not a fixed time)
+            await wait_on(pilot, lambda: isinstance(app.screen, ConfirmScreen), "q: the confirm screen")
+            await wait_on(pilot, lambda: "Abort the session?" in screen_text(app), "q: the question drawn")
+            assert "kept" in screen_text(app)
             await press(pilot, "n")  # changed my mind
-            await wait_for(pilot, lambda: not isinstance(app.screen, ConfirmScreen), 5)
+            await wait_on(pilot, lambda: not isinstance(app.screen, ConfirmScreen), "n: the confirm screen gone")
             assert not eng.finished.is_set()
             await press(pilot, "ctrl+c")
-            await wait_for(pilot, lambda: isinstance(app.screen, ConfirmScreen), 5)
+            await wait_on(pilot, lambda: isinstance(app.screen, ConfirmScreen), "ctrl+c: the confirm screen")
             await press(pilot, "y")
-            await wait_for(pilot, lambda: eng.finished.is_set(), 10)
-            await pilot.pause(0.2)
+            await wait_on(pilot, lambda: eng.finished.is_set(), "y: the session ended")
+            await wait_on(pilot, lambda: app.return_value is not None, "y: the app's result")
         return app.return_value
 
     try:
@@ -183,24 +204,33 @@ def test_unplugged_cable_shows_a_message_and_reconnects(tmp_path):
             await operate(pilot, eng, stop=lambda st: st.step == "static" and (st.progress or 0) > 0.2)
             t0 = time.monotonic()
             bench.unplug()
-            assert await wait_for(pilot, lambda: "disconnected" in screen_text(app), 2.0), "no message within 2 s"
+            slept, n = 0.0, 0  # how long the test's own 30 ms pauses took: how starved this process is
+            while "disconnected" not in screen_text(app):
+                assert time.monotonic() - t0 < HANG_S, f"no disconnected message in {HANG_S:g} s"
+                a = time.monotonic()
+                await pilot.pause(0.03)
+                slept, n = slept + time.monotonic() - a, n + 1
             seen["dt"] = time.monotonic() - t0
+            seen["slowdown"] = slept / (0.03 * n) if n else 1.0
             seen["text"] = screen_text(app)
             await press(pilot, "r")  # reconnect (the simulated bridge comes back on a new pty) and redo
-            await wait_for(pilot, lambda: eng.latest.link_problem is None and eng.latest.step == "static"
-                           and eng.latest.status == "running", 10)
+            await wait_on(pilot, lambda: eng.latest.link_problem is None and eng.latest.step == "static"
+                          and eng.latest.status == "running", "r: reconnected, the static step redone")
             await operate(pilot, eng, stop=lambda st: st.step == "attitude")
             await press(pilot, "q")
-            await wait_for(pilot, lambda: isinstance(app.screen, ConfirmScreen), 5)
+            await wait_on(pilot, lambda: isinstance(app.screen, ConfirmScreen), "q: the confirm screen")
             await press(pilot, "y")
-            await wait_for(pilot, lambda: eng.finished.is_set(), 10)
+            await wait_on(pilot, lambda: eng.finished.is_set(), "y: the session ended")
 
     try:
         asyncio.run(run())
     finally:
         bench.stop()
         eng.capture.close()
-    assert seen["dt"] < 2.0
+    # on screen within 2 s (the port's closing read at once, not the 1.5 s stall detector: the message
+    # says "disconnected"); a machine that runs this process's own 30 ms polls k times slower gets
+    # k times that (a quiet machine: k about 1)
+    assert seen["dt"] < 2.0 * max(1.0, seen["slowdown"]), seen
     assert "capture so far is kept" in seen["text"] and "r: reconnect" in seen["text"]
     ev = events_of(tmp_path / "cap")
     st = [e for e in ev if e["event"] == "step_end" and e["step"] == "static"]
@@ -358,10 +388,10 @@ class Fed:
                              f"{eng.latest.message}")
 
     async def settle(self, pilot):
-        for _ in range(100):
-            if self.eng._q.qsize() == 0:
-                break
-            await pilot.pause(0.01)
+        """Until the engine has taken every chunk fed and the app has drawn its latest state."""
+        app, eng = self.app, self.eng
+        await wait_on(pilot, lambda: eng._q.qsize() == 0 and app._latest is eng.latest and not app._posted,
+                      "the engine's latest state drawn")
         await pilot.pause(0.15)
 
     def close(self):
@@ -530,14 +560,14 @@ def test_pilot_small_defects_of_the_first_trial(tmp_path):
         await fed.run(pilot, lambda st: st.step == "warmup" and st.sample_time_s > 12)
         # an empty override reason is refused, and the screen says so
         await press(pilot, "o")
-        await wait_for(pilot, lambda: isinstance(app.screen, ReasonScreen), 5)
+        await wait_on(pilot, lambda: isinstance(app.screen, ReasonScreen), "o: the reason screen")
         await press(pilot, "enter")
-        await pilot.pause(0.1)
+        await wait_on(pilot, lambda: "A reason is needed" in screen_text(app), "an empty reason refused")
         seen["empty_reason"] = screen_text(app)
         for ch in "heater broken":
             await press(pilot, ch if ch != " " else "space")
         await press(pilot, "enter")
-        await wait_for(pilot, lambda: not isinstance(app.screen, ReasonScreen), 5)
+        await wait_on(pilot, lambda: not isinstance(app.screen, ReasonScreen), "the reason screen gone")
         await fed.run(pilot, lambda st: st.step == "static", max_s=20)
         await fed.settle(pilot)
         seen["overridden_bar"] = screen_text(app).splitlines()[1]
@@ -552,11 +582,11 @@ def test_pilot_small_defects_of_the_first_trial(tmp_path):
         seen["accepted1"] = assert_fits(app)
         # the command palette's Quit asks first
         await app.action_quit()
-        await wait_for(pilot, lambda: isinstance(app.screen, ConfirmScreen), 5)
-        await wait_for(pilot, lambda: "Abort" in screen_text(app), 5)
+        await wait_on(pilot, lambda: isinstance(app.screen, ConfirmScreen), "quit: the confirm screen")
+        await wait_on(pilot, lambda: "Abort" in screen_text(app), "quit: the question drawn")
         seen["palette_quit"] = screen_text(app)
         await press(pilot, "n")
-        await wait_for(pilot, lambda: not isinstance(app.screen, ConfirmScreen), 5)
+        await wait_on(pilot, lambda: not isinstance(app.screen, ConfirmScreen), "n: the confirm screen gone")
         assert not fed.eng.finished.is_set()
 
         def extra_on_fit_failure(st):

@@ -108,11 +108,12 @@ def test_write_offsets_over_iio(tmp_path, monkeypatch):
     n = 5000
 
     def kernel():
-        """The driver's part: once the calibbias attributes are written, stream what the part sends."""
+        """The driver's part: once the calibbias attributes are written and the buffer enabled, stream
+        what the part sends (waited on, however long the command takes to get there; 60 s bounds a hang)."""
         t0 = time.monotonic()
-        while time.monotonic() - t0 < 10:
-            vals = [int((fake.devdir / f"in_anglvel_{a}_calibbias").read_text()) for a in "xyz"]
-            if any(vals) and fake.attr("buffer/enable") == "1":
+        while time.monotonic() - t0 < 60:
+            vals = [int((fake.devdir / f"in_anglvel_{a}_calibbias").read_text() or 0) for a in "xyz"]
+            if all(vals) and fake.attr("buffer/enable") == "1":  # (all three biases are non-zero counts)
                 break
             time.sleep(0.01)
         offs = np.array(vals) * 0.0125
@@ -126,7 +127,7 @@ def test_write_offsets_over_iio(tmp_path, monkeypatch):
         r = device.write_offsets(pdir, SERIAL, "iio:device0", verify_s=2.0, options=fake.options())
     finally:
         fake.close()
-    th.join(2)
+    th.join(60)
     assert [int((fake.devdir / f"in_anglvel_{a}_calibbias").read_text()) for a in "xyz"] == \
         [int(v) for v in np.rint(-bias / 0.0125)]
     assert "XMAGN_HIF" not in r["registers"] and any("IIO driver has no attribute" in x for x in r["notes"])

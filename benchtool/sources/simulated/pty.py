@@ -228,7 +228,13 @@ class PtySimulator:
                 self.samples_sent += int(is_sample[:nfit].sum())
                 self.samples_dropped += int(is_sample[nfit:].sum())
             if final:
-                self._drain(pending, time.monotonic() + 1.0)
+                # what the transmit buffer holds still goes out while the host keeps reading (a
+                # loaded host may be seconds behind); a second without it taking a byte ends it
+                while pending and not self._stop.is_set():
+                    left = len(pending)
+                    self._drain(pending, time.monotonic() + 1.0)
+                    if len(pending) == left:
+                        break
                 return
             deadline = tick + self.chunk_s
             self._drain(pending, deadline)
