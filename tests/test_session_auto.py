@@ -238,7 +238,11 @@ def test_replay_of_the_bare_dump_gives_the_sessions_profile(tmp_path, seed):
     0.35 σ while the session's rests were cut by its steps and the dump's by the still stretches.)"""
     from benchtool.sources.simulated import SimulatedADIS16405
 
-    for k, z in _session_vs_bare_replay(tmp_path, SimulatedADIS16405(seed)).items():
+    # seed 0 warms up from the bench's ambient as a unit taken off the shelf does (the full
+    # warm-up in the dump, that replay segments without the events); the others start at the
+    # procedure's 34 °C (a 5 s warm-up: their check is the fit's equality, not the warm-up's)
+    start = {} if seed == 0 else {"start_temp_c": WARM_C}
+    for k, z in _session_vs_bare_replay(tmp_path, SimulatedADIS16405(seed, **start)).items():
         assert np.all(z < 0.2), f"{k}: replay vs session {np.round(z, 3)} σ"
 
 
@@ -247,6 +251,8 @@ def test_replay_of_the_bare_dump_gives_the_sessions_profile(tmp_path, seed):
 # axis-to-frame figure, and the worst-case unit: all of hard iron to 100 mgauss, a heater stalling short
 # (33.14 °C), the misalignment, a slow warm-up and 102.4 Hz at once (its seed 3); one seed each
 UNIT_VARIANTS = [("rates", 2), ("rates", 4), ("warmup", 2), ("misaligned", 1), ("worst-case", 3)]
+WARMUP_VARIANTS = ("warmup", "worst-case")  # their warm-up (slow, stalling short) is what they vary
+WARM_C = 34.0
 
 
 @pytest.mark.parametrize("variant,seed", UNIT_VARIANTS)
@@ -255,6 +261,7 @@ def test_replay_of_a_variant_units_bare_dump_gives_the_sessions_profile(tmp_path
     (:func:`benchtool.sources.simulated.variant_unit`) in a guided session."""
     from benchtool.sources.simulated import variant_unit
 
-    sen = variant_unit(variant, seed)
+    # the variants that are not about the warm-up (its rate, its misalignment) start at 34 °C
+    sen = variant_unit(variant, seed, **({} if variant in WARMUP_VARIANTS else {"start_temp_c": WARM_C}))
     for k, z in _session_vs_bare_replay(tmp_path, sen).items():
         assert np.all(z < 0.2), f"{variant} seed {seed}, {k}: replay vs session {np.round(z, 3)} σ"

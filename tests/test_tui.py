@@ -66,9 +66,12 @@ def screen_text(app) -> str:
     return "\n".join(strip.text.rstrip() for strip in app.screen._compositor.render_strips())
 
 
-def live_session(tmp_path, *, seed=1, plan=(), **sections):
+WARM_C = 34.0  # a unit already at the procedure's 34 °C: a 5 s warm-up, for tests that do not judge it
+
+
+def live_session(tmp_path, *, seed=1, plan=(), start_temp_c=None, **sections):
     proc = load_procedure(short_procedure(tmp_path / "p.toml", simulate={"tracks": list(plan)}, **sections))
-    bench = SimBench(seed=seed, speed=SPEED)
+    bench = SimBench(seed=seed, speed=SPEED, start_temp_c=start_temp_c)
     eng = run_session(proc, bench=bench, capture_dir=tmp_path / "cap", profiles_dir=tmp_path / "profiles",
                       auto=False)
     return eng, bench, SessionApp(eng, simulated=True, speed=SPEED)
@@ -118,7 +121,7 @@ async def operate(pilot, eng, *, stop=None, on_failed=None, timeout: float = 180
 
 
 def test_whole_session_with_a_rejected_track_redone(tmp_path):
-    eng, bench, app = live_session(tmp_path, seed=1, plan=["normal", "saturating"])
+    eng, bench, app = live_session(tmp_path, seed=1, plan=["normal", "saturating"], start_temp_c=WARM_C)
     seen = {}
 
     async def on_failed(pilot, st):
@@ -148,7 +151,7 @@ def test_whole_session_with_a_rejected_track_redone(tmp_path):
     reps = eng.latest.track_reports
     assert sorted(r["track"] for r in reps if r["accepted"]) == list(range(1, eng.p.tracks.count + 1))
     rejected = [r for r in reps if not r["accepted"]]
-    assert rejected and rejected[0]["track"] == 2 and rejected[0]["hand"] == "saturating"
+    assert rejected and rejected[0]["track"] == 2 and rejected[0]["hand"] == "saturating", [(r["name"], r.get("reason")) for r in rejected]
     prof = tomllib.loads((tmp_path / "profiles" / "SIM-00001" / "current.toml").read_text())
     assert prof["session"]["outcome"] == "pass" and prof["session"]["auto"] is False
     ev = events_of(tmp_path / "cap")
@@ -196,7 +199,7 @@ def test_quit_asks_first_then_aborts_keeping_the_capture(tmp_path):
 
 
 def test_unplugged_cable_shows_a_message_and_reconnects(tmp_path):
-    eng, bench, app = live_session(tmp_path, seed=3, static={"duration_s": 15.0})
+    eng, bench, app = live_session(tmp_path, seed=3, start_temp_c=WARM_C, static={"duration_s": 15.0})
     seen = {}
 
     async def run():
@@ -240,10 +243,30 @@ def test_unplugged_cable_shows_a_message_and_reconnects(tmp_path):
 # --- snapshots (deterministic states from the in-process feed) --------------------------------------
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def frozen_states(tmp_path_factory):
     """States of an operator-driven session on the deterministic feed (seed 1), frozen at the
-    warm-up (60 %), during track 2's motion and at the results; paths replaced by fixed ones."""
+    warm-up (60 %), during track 2's motion and at the results; paths replaced by fixed ones.
+    Built once per run: under pytest-xdist the first worker to need them builds them, the others
+    load its pickle (the same states: the feed is deterministic)."""
+    import fcntl
+    import os
+    import pickle
+
+    if os.environ.get("PYTEST_XDIST_WORKER") is None:
+        return _build_frozen_states(tmp_path_factory)
+    shared = tmp_path_factory.getbasetemp().parent  # the run's directory, common to the workers
+    with open(shared / "frozen_states.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        cached = shared / "frozen_states.pickle"
+        if cached.exists():
+            return pickle.loads(cached.read_bytes())
+        states = _build_frozen_states(tmp_path_factory)
+        cached.write_bytes(pickle.dumps(states))
+        return states
+
+
+def _build_frozen_states(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("frozen")
     proc = load_procedure(short_procedure(tmp / "p.toml"))
     sen = SimulatedADIS16405(1)
@@ -352,9 +375,9 @@ def assert_fits(app, st=None) -> str:
 class Fed:
     """An engine fed chunk by chunk from the test, the app on top."""
 
-    def __init__(self, tmp_path, *, seed=1, plan=(), **sections):
+    def __init__(self, tmp_path, *, seed=1, plan=(), start_temp_c=None, **sections):
         proc = load_procedure(short_procedure(tmp_path / "p.toml", simulate={"tracks": list(plan)}, **sections))
-        self.sen = SimulatedADIS16405(seed)
+        self.sen = SimulatedADIS16405(seed, start_temp_c=start_temp_c)
         self.cw = CaptureWriter(tmp_path / "cap")
         self.eng = Engine(proc, self.cw, profiles_dir=tmp_path / "profiles", hand=SimulatedHand(self.sen, plan),
                           auto=False, source_label="simulated")
@@ -413,7 +436,7 @@ def _run_app(fed, body):
 
 
 def test_pilot_motion_during_static_then_completes(tmp_path):
-    fed = Fed(tmp_path, static={"duration_s": 10.0})
+    fed = Fed(tmp_path, start_temp_c=WARM_C, static={"duration_s": 10.0})
     seen = {}
 
     async def body(pilot):
@@ -437,7 +460,7 @@ def test_pilot_motion_during_static_then_completes(tmp_path):
 
 
 def test_pilot_saturation_rejects_within_a_second_of_the_peak(tmp_path):
-    fed = Fed(tmp_path, plan=["saturating"])
+    fed = Fed(tmp_path, plan=["saturating"], start_temp_c=WARM_C)
     seen = {}
 
     async def body(pilot):
@@ -474,7 +497,7 @@ def test_pilot_magnetic_disturbance_shown_at_the_attitude_and_in_a_track(tmp_pat
     # the paper's three tracks: what is shown on screen when a magnet is near, not the track count
     # (with the default 8, the magnet's samples in the kept track 2 stay in the magnetometer's
     # self-calibration and a later track reads a 1° dip change: a known defect, see the report)
-    fed = Fed(tmp_path, attitude={"duration_s": 3.0}, tracks={"count": 3})
+    fed = Fed(tmp_path, start_temp_c=WARM_C, attitude={"duration_s": 3.0}, tracks={"count": 3})
     seen = {}
 
     def magnet_in_track2(st):
@@ -519,7 +542,7 @@ def test_pilot_link_lost_and_resumed(tmp_path):
     from benchtool.batch import SampleBatch
     from benchtool.sources.serial_source import LinkStats, SourceUpdate
 
-    fed = Fed(tmp_path, static={"duration_s": 10.0})
+    fed = Fed(tmp_path, start_temp_c=WARM_C, static={"duration_s": 10.0})
     seen = {}
 
     async def body(pilot):
