@@ -341,12 +341,13 @@ class FitData:
         means = stage.rest_means(x, noise)
         refs = stage.calibrate_references(x, means, calibrate_mag=calibrate_mag, calibrate_accel=calibrate_accel,
                                           accel_model=accel_model, accel_sys_sigma_g=accel_sys_sigma_g,
-                                          mag_dip_tol_deg=mag_dip_tol_deg)
+                                          mag_rel_tol=mag_rel_tol, mag_dip_tol_deg=mag_dip_tol_deg)
         all_rests = stage.rest_data(x, noise, means, refs)
         rest_of = {r.name: r for r in all_rests}
         static.attitude = rest_of["static"].attitude
         tracks = stage.track_data(x, rest_of, gyro_range_dps=batch.gyro_range_dps, have_mag=means.have_mag,
-                                  g_tol=g_tol, mag_rel_tol=mag_rel_tol, mag_dip_tol_deg=mag_dip_tol_deg)
+                                  g_tol=g_tol, mag_rel_tol=mag_rel_tol, mag_dip_tol_deg=mag_dip_tol_deg,
+                                  mag_disturbed=refs.mag_disturbed)
         fd = cls(static, [r for r in all_rests if r.name != "static"], tracks, noise, float(x.segments.temperature_c),
                  float(x.fs), float(batch.gyro_range_dps), float(bi), list(x.segments.notes) + bi_notes + refs.notes)
         fd.bias_instability_source = bi_source

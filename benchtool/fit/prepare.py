@@ -154,43 +154,97 @@ class ReferenceCalibration:
     accel_cal: refcal.AccelCalibration | None = None
     report: dict = field(default_factory=dict)  # FitData.calibration
     notes: list = field(default_factory=list)
+    # tracks whose rests are not in the session's one field (name -> why): left out of the
+    # magnetometer's calibration, gravity only (:func:`field_changes`)
+    mag_disturbed: dict = field(default_factory=dict)
+    in_field: np.ndarray | None = None  # the rests (``RestMeans.items``) in the one field, when some are not
 
 
 def calibrate_references(x: SessionArrays, means: RestMeans, *, calibrate_mag: bool = True,
                          calibrate_accel: bool = True, accel_model: str = "auto",
-                         accel_sys_sigma_g: float | None = None,
+                         accel_sys_sigma_g: float | None = None, mag_rel_tol: float = 0.01,
                          mag_dip_tol_deg: float = 0.5) -> ReferenceCalibration:
     """The magnetometer (hard and soft iron, :func:`_calibrate_mag`), then the accelerometer
-    (:func:`_calibrate_accel`), each applied to the rests' means."""
+    (:func:`_calibrate_accel`), each applied to the rests' means.
+
+    The magnetometer's ellipsoid is one field's: a track whose rests do not read the session's
+    field (:func:`field_changes`: a magnet put near the bench, for a while or for good) is left
+    out of it and the calibration redone without it (until the set of such tracks stays the
+    same); those tracks go gravity only (``mag_disturbed``). When the tracks of the one field
+    alone do not calibrate the magnetometer, every track is gravity only, and a note says so."""
+    left: dict = {}
+    in_field = None
+    for _ in range(len(x.segments.tracks) + 1):
+        rc = _references(x, means, left, in_field, calibrate_mag=calibrate_mag, calibrate_accel=calibrate_accel,
+                         accel_model=accel_model, accel_sys_sigma_g=accel_sys_sigma_g, mag_dip_tol_deg=mag_dip_tol_deg)
+        if rc.mag_cal is None:
+            if left:  # the field changed, and its one field's tracks alone do not calibrate it
+                rc.mag_disturbed = {ts.name: "the field changed during the session and the magnetometer is not "
+                                             "calibrated" for ts in x.segments.tracks}
+                rc.notes.append(f"the field changed ({_names(left)}: a magnet near the bench?) and the rest do not "
+                                f"calibrate the magnetometer: every track gravity only")
+            return rc
+        found, in_field = _field_check(x, means, rc, rel_tol=mag_rel_tol, dip_tol_deg=mag_dip_tol_deg)
+        new = [k for k in found if k not in left]
+        if not new:
+            break
+        # the worst first: a fit through two fields bends the others' |B| and dip too
+        worst = max(new, key=lambda k: found[k][1])
+        left[worst] = found[worst][0]
+    rc.mag_disturbed = {k: why for k, (why, _) in found.items()}
+    if left:
+        n_in = len([ts for ts in x.segments.tracks if ts.name not in left])
+        rc.notes.append(f"the field changed (a magnet near the bench?): {_names(rc.mag_disturbed)} in another field, "
+                        f"gravity only; the magnetometer calibrated on the other {n_in} tracks")
+    return rc
+
+
+def _names(d, most: int = 4) -> str:
+    """The first names of ``d``, and how many more."""
+    k = list(d)
+    return ", ".join(k[:most]) + (f" and {len(k) - most} more" if len(k) > most else "")
+
+
+def _references(x: SessionArrays, means: RestMeans, left_out: dict, in_field, *, calibrate_mag: bool,
+                calibrate_accel: bool, accel_model: str, accel_sys_sigma_g: float | None,
+                mag_dip_tol_deg: float) -> ReferenceCalibration:
+    """One pass of :func:`calibrate_references`: the tracks ``left_out`` not in the magnetometer's
+    fit, the dips of the rests ``in_field`` (a mask over ``means.items``; all when None) alone in
+    the accelerometer's."""
     rc = ReferenceCalibration(means.accel_g, means.mag_gauss,
                               ACCEL_SYS_SIGMA_G if accel_sys_sigma_g is None else float(accel_sys_sigma_g), 0)
     if not means.have_mag:
         rc.notes.append(f"no magnetic field measured (|B| < {MIN_FIELD_GAUSS} gauss): every track gravity only")
     if calibrate_mag and means.have_mag:
-        _calibrate_mag(rc, x, means)
-    _calibrate_accel(rc, means, calibrate_accel, accel_model, accel_sys_sigma_g, mag_dip_tol_deg)
+        _calibrate_mag(rc, x, means, left_out)
+    rc.in_field = in_field if rc.mag_cal is not None else None
+    _calibrate_accel(rc, means, calibrate_accel, accel_model, accel_sys_sigma_g, mag_dip_tol_deg, rc.in_field)
     rc.report["n_poses"] = rc.n_poses
     return rc
 
 
-def _calibrate_mag(rc: ReferenceCalibration, x: SessionArrays, means: RestMeans) -> None:
+def _calibrate_mag(rc: ReferenceCalibration, x: SessionArrays, means: RestMeans, left_out=()) -> None:
     """Hard and soft iron from the field's samples where the attitude changes (the tracks, rests
-    included): a long static capture is one orientation and would swamp them if sampled uniformly
-    in time."""
+    included, but those ``left_out``: another field's): a long static capture is one orientation
+    and would swamp them if sampled uniformly in time."""
     m = x.mag_gauss
     lo = min(sl.start for _, sl, _ in means.items)
     hi = max(sl.stop for _, sl, _ in means.items)
     spans = [(ts.rest_before or ts.motion or ts.rest_after, ts.rest_after or ts.motion or ts.rest_before)
-             for ts in x.segments.tracks]
+             for ts in x.segments.tracks if ts.name not in left_out]
     spans = [(a0.start, a1.stop) for a0, a1 in spans if a0 is not None and a1 is not None]
     n_span = sum(b - a for a, b in spans)
     if n_span >= 100:
         step = max(1, n_span // 5000)
         mfit = np.concatenate([m[a:b:step] for a, b in spans])
+    elif left_out:  # too little of the one field's data left
+        mfit = m[:0]
     else:
         mfit = m[lo:hi:max(1, (hi - lo) // 5000)]
     mc = refcal.mag_ellipsoid_fit(mfit)
     rc.report["mag_calibration"] = mc.to_dict()
+    if left_out:
+        rc.report["mag_calibration"]["tracks_left_out"] = list(left_out)
     if mc.ok:
         rc.mag_cal = mc
         rc.mag_gauss = mc.apply(rc.mag_gauss)
@@ -200,19 +254,74 @@ def _calibrate_mag(rc: ReferenceCalibration, x: SessionArrays, means: RestMeans)
         rc.notes.append(f"magnetometer not self-calibrated: {mc.reason}")
 
 
+def field_changes(x: SessionArrays, means: RestMeans, refs: ReferenceCalibration, *, rel_tol: float = 0.01,
+                  dip_tol_deg: float = 0.5, nsigma: float = 5.0) -> dict:
+    """The tracks whose rests do not read the session's one field: {track name: why}.
+
+    The one field is the one (|B| and dip, from the calibrated means) that most tracks' two rests
+    agree with (then most rests), within :func:`benchtool.attitude.magnetic_consistency`'s limits:
+    ``nsigma`` times the noise and the floors ``rel_tol`` of |B| and ``dip_tol_deg``. A track
+    counts when either rest is off that field, or its two rests disagree with each other. A magnet
+    near the bench for a while, or left there for good, so leaves only the tracks of one field in
+    the magnetometer's calibration, whichever part of the session is the longer."""
+    found, _ = _field_check(x, means, refs, rel_tol=rel_tol, dip_tol_deg=dip_tol_deg, nsigma=nsigma)
+    return {k: why for k, (why, _) in found.items()}
+
+
+def _field_check(x: SessionArrays, means: RestMeans, refs: ReferenceCalibration, *, rel_tol: float = 0.01,
+                 dip_tol_deg: float = 0.5, nsigma: float = 5.0) -> tuple[dict, np.ndarray | None]:
+    """:func:`field_changes` as {track name: (why, how far off: the largest difference over its
+    limit)}, and the mask of the rests (``means.items``) in the one field (None: no field)."""
+    if refs.mag_cal is None or len(means.items) < 2:
+        return {}, None
+    sa = np.sqrt(means.accel_sigma_g ** 2 + refs.accel_sys_sigma_g ** 2)
+    atts = att.rest_attitudes(refs.accel_g, refs.mag_gauss, sa, means.mag_sigma_gauss)
+    B = np.array([a.b_norm_gauss for a in atts])
+    D = np.array([a.dip_deg for a in atts])
+    sB = np.array([a.sigma_b_norm_gauss for a in atts])
+    sD = np.array([a.sigma_dip_deg for a in atts])
+    ok = ((np.abs(B[:, None] - B[None]) <= np.maximum(nsigma * np.hypot(sB[:, None], sB[None]),
+                                                       rel_tol * 0.5 * (B[:, None] + B[None])))
+          & (np.abs(D[:, None] - D[None]) <= np.maximum(nsigma * np.hypot(sD[:, None], sD[None]), dip_tol_deg)))
+    at = {name: i for i, (name, _, _) in enumerate(means.items)}
+    pairs = [(ts.name, at.get(f"{ts.name}.start"), at.get(f"{ts.name}.end")) for ts in x.segments.tracks]
+    pairs = [(n, i, j) for n, i, j in pairs if i is not None and j is not None]
+    if not pairs:
+        return {}, None
+    I, J = np.array([i for _, i, _ in pairs]), np.array([j for _, _, j in pairs])
+    score = (ok[:, I] & ok[:, J]).sum(axis=1) * (len(B) + 1) + ok.sum(axis=1)
+    main = ok[int(np.argmax(score))]
+    B0, D0 = float(np.median(B[main])), float(np.median(D[main]))
+    off = np.maximum(np.abs(B - B0) / np.maximum(nsigma * sB, rel_tol * B0),
+                     np.abs(D - D0) / np.maximum(nsigma * sD, dip_tol_deg))
+    pair = np.maximum(np.abs(B[I] - B[J]) / np.maximum(nsigma * np.hypot(sB[I], sB[J]), rel_tol * 0.5 * (B[I] + B[J])),
+                      np.abs(D[I] - D[J]) / np.maximum(nsigma * np.hypot(sD[I], sD[J]), dip_tol_deg))
+    out = {}
+    for (name, i, j), pk in zip(pairs, pair):
+        bad = [f"{where} rest |B| {B[k]:.4f} gauss, dip {D[k]:.2f}°" for k, where in ((i, "start"), (j, "end"))
+               if off[k] > 1.0]
+        if bad:
+            out[name] = ("; ".join(bad) + f"; the session's {B0:.4f} gauss, {D0:.2f}°", float(max(off[i], off[j])))
+        elif pk > 1.0:
+            out[name] = (att.magnetic_consistency(atts[i], atts[j], rel_tol=rel_tol, dip_tol_deg=dip_tol_deg,
+                                                  nsigma=nsigma) or "its rests' fields differ", float(pk))
+    return out, off <= 1.0
+
+
 def _calibrate_accel(rc: ReferenceCalibration, means: RestMeans, calibrate_accel: bool, accel_model: str,
-                     accel_sys_sigma_g: float | None, mag_dip_tol_deg: float) -> None:
+                     accel_sys_sigma_g: float | None, mag_dip_tol_deg: float, dip_rests=None) -> None:
     """With enough distinct poses (``accel_model`` "auto") bias, scale and misalignment, else (or when
-    that fails) the bias alone; each applied to the rests' accelerometer means."""
+    that fails) the bias alone; each applied to the rests' accelerometer means. ``dip_rests``: the
+    rests in the session's one field (a mask; all when None): the others' dip does not enter."""
     have_mag, sa, sm = means.have_mag, means.accel_sigma_g, means.mag_sigma_gauss
     am, mm = rc.accel_g, rc.mag_gauss
     rc.n_poses = n_poses = int(orientation_groups(am, mm if have_mag else np.tile([1.0, 0.0, 0.0], (len(am), 1)), sa,
-                                                  sm).max() + 1) if len(am) else 0
+                                                  sm, field_known=dip_rests).max() + 1) if len(am) else 0
     if calibrate_accel and accel_model not in ("auto", "bias"):
         raise BenchtoolError(f"accel_model must be 'auto' or 'bias', not {accel_model!r}")
     if calibrate_accel and accel_model == "auto" and n_poses >= ACCEL_SCALE_MIN_POSES:
         ac = refcal.accel_calibration_from_rests(am, sa, mm if have_mag else None, sm, n_poses=n_poses,
-                                                 dip_tol_deg=mag_dip_tol_deg)
+                                                 dip_tol_deg=mag_dip_tol_deg, dip_rests=dip_rests)
         rc.report["accel_calibration"] = ac.to_dict()
         if ac.ok and ac.level in ("scale", "full"):
             rc.accel_cal = ac
@@ -234,7 +343,8 @@ def _calibrate_accel(rc: ReferenceCalibration, means: RestMeans, calibrate_accel
         else:
             rc.notes.append(f"accelerometer scale/misalignment not calibrated ({ac.reason or ac.level}); bias only")
     if calibrate_accel and rc.accel_cal is None:
-        ab = refcal.accel_bias_from_rests(am, mm if have_mag else None, sa, sm, dip_tol_deg=mag_dip_tol_deg)
+        ab = refcal.accel_bias_from_rests(am, mm if have_mag else None, sa, sm, dip_tol_deg=mag_dip_tol_deg,
+                                          dip_rests=dip_rests)
         rc.report["accel_bias"] = ab.to_dict()
         if ab.ok:
             rc.accel_g = am - ab.bias_g
@@ -251,7 +361,8 @@ def rest_data(x: SessionArrays, noise: NoiseStats, means: RestMeans, refs: Refer
     t, off, have_mag = x.t_s, x.offset, means.have_mag
     am, mm, sa, sm = refs.accel_g, refs.mag_gauss, means.accel_sigma_g, means.mag_sigma_gauss
     sa_tot = np.sqrt(sa ** 2 + refs.accel_sys_sigma_g ** 2)
-    orient = orientation_groups(am, mm if have_mag else np.tile([1.0, 0.0, 0.0], (len(am), 1)), sa, sm)
+    orient = orientation_groups(am, mm if have_mag else np.tile([1.0, 0.0, 0.0], (len(am), 1)), sa, sm,
+                                field_known=refs.in_field)
     atts = att.rest_attitudes(am, mm if have_mag else None, sa_tot, sm)
     dur = means.duration_s
     out = []
@@ -265,11 +376,12 @@ def rest_data(x: SessionArrays, noise: NoiseStats, means: RestMeans, refs: Refer
 
 
 def track_data(x: SessionArrays, rest_of: dict, *, gyro_range_dps: float, have_mag: bool, g_tol: float = 0.05,
-               mag_rel_tol: float = 0.01, mag_dip_tol_deg: float = 0.5) -> list:
+               mag_rel_tol: float = 0.01, mag_dip_tol_deg: float = 0.5, mag_disturbed: dict | None = None) -> list:
     """Per track (:class:`TrackData`) the integration window (from the last sample of the rest
     before to the first of the rest after), its pre-integration, the reference rotation and its
     covariance between the rests' attitudes, the track checks (:func:`track_checks`) and the
-    magnetic consistency of its rests (else gravity only)."""
+    magnetic consistency of its rests (else gravity only; so too a track in ``mag_disturbed``,
+    :attr:`ReferenceCalibration.mag_disturbed`: its rests are not in the session's one field)."""
     t, g, off = x.t_s, x.gyro_dps, x.offset
     blk = int(min(64, max(1, round(0.02 * x.fs))))
     tracks: list[TrackData] = []
@@ -291,6 +403,8 @@ def track_data(x: SessionArrays, rest_of: dict, *, gyro_range_dps: float, have_m
             cov = ra.attitude.cov + dR.T @ rb.attitude.cov @ dR
             why = att.magnetic_consistency(rb.attitude, ra.attitude, rel_tol=mag_rel_tol,
                                            dip_tol_deg=mag_dip_tol_deg) if have_mag else "no magnetometer"
+            if why is None and mag_disturbed and ts.name in mag_disturbed:
+                why = mag_disturbed[ts.name]
             if why is not None:
                 gravity_only = True
                 flags.append(f"magnetic disturbance ({why}): gravity only" if have_mag else "no magnetometer: gravity only")
@@ -362,10 +476,12 @@ def _interval_means(arrays: list, slices: list) -> list:
 
 
 def orientation_groups(accel: np.ndarray, mag: np.ndarray, accel_sigma_g: np.ndarray, mag_sigma_gauss: np.ndarray,
-                       floor_deg: float = 0.03, nsigma: float = 6.0) -> np.ndarray:
+                       floor_deg: float = 0.03, nsigma: float = 6.0, field_known=None) -> np.ndarray:
     """Group ids of rests taken in the same orientation: gravity and field directions both agree
     within ``nsigma`` of their noise (or ``floor_deg``). Such rests share the accelerometer's
-    systematic error (an error of the sensor in that orientation)."""
+    systematic error (an error of the sensor in that orientation). ``field_known`` (a mask): the
+    rests whose field is the session's; another's field direction says nothing of the orientation,
+    so there gravity alone decides."""
     a = np.asarray(accel, float)
     m = np.asarray(mag, float)
     n = a.shape[0]
@@ -379,6 +495,9 @@ def orientation_groups(accel: np.ndarray, mag: np.ndarray, accel_sigma_g: np.nda
     ta = np.maximum(nsigma * np.hypot(da[:, None], da[None, :]), fl)
     tm = np.maximum(nsigma * np.hypot(dm[:, None], dm[None, :]), fl)
     same = (ang_a <= ta) & (ang_m <= tm)
+    if field_known is not None:
+        kn = np.asarray(field_known, bool)
+        same |= (ang_a <= ta) & ~(kn[:, None] & kn[None, :])
     gid = -np.ones(n, dtype=int)
     k = 0
     for i in range(n):

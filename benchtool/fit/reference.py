@@ -203,9 +203,11 @@ class AccelBias:
 
 def accel_bias_from_rests(accel: np.ndarray, mag: np.ndarray | None, accel_sigma_g: np.ndarray,
                           mag_sigma_gauss: np.ndarray | None = None, *, max_sigma_g: float = 0.005,
-                          max_bias_g: float = 0.1, iterations: int = 8, dip_tol_deg: float = 0.5) -> AccelBias:
+                          max_bias_g: float = 0.1, iterations: int = 8, dip_tol_deg: float = 0.5,
+                          dip_rests=None) -> AccelBias:
     """Gauss-Newton for (bias, dip) from rest means (n, 3); the dip equations are used when ``mag``
-    is given and the field's dip is the same at every rest. ``ok=False`` (zero bias) when the
+    is given and the field's dip is the same at every rest (of the rests ``dip_rests``, a boolean
+    mask, when given: those known to read the session's one field). ``ok=False`` (zero bias) when the
     orientations do not determine the bias to ``max_sigma_g``.
 
     The dip is a property of the field at the bench, not of the accelerometer: a magnet put near
@@ -216,7 +218,7 @@ def accel_bias_from_rests(accel: np.ndarray, mag: np.ndarray | None, accel_sigma
     one, the field is left out and the bias comes from |g| = 1 alone (``mag_used`` False, ``note``
     says why); a constant magnetic offset cannot corrupt the gravity reference."""
     kw = dict(max_sigma_g=max_sigma_g, max_bias_g=max_bias_g, iterations=iterations)
-    joint = _accel_bias_fit(accel, mag, accel_sigma_g, mag_sigma_gauss, **kw)
+    joint = _accel_bias_fit(accel, mag, accel_sigma_g, mag_sigma_gauss, dip_rests=dip_rests, **kw)
     if mag is None or not math.isfinite(joint.dip_spread_deg) or joint.dip_spread_deg <= dip_tol_deg:
         return joint
     first = joint.dip_spread_deg
@@ -419,7 +421,8 @@ def _accel_residuals(p, level, a, sa, mu, sd, use_mag):
         P = exp_so3(p[k + 1:k + 4])
         w = mu @ P.T
         s = np.clip(-(v / nv[:, None] * w).sum(axis=1), -1.0, 1.0)
-        r.append((np.arcsin(s) - dip) / sd)
+        d = (np.arcsin(s) - dip) / sd
+        r.append(d[np.isfinite(sd)])  # NaN: a rest whose dip is left out
     return np.concatenate(r)
 
 
@@ -427,24 +430,27 @@ def accel_calibration_from_rests(accel: np.ndarray, accel_sigma_g, mag: np.ndarr
                                  mag_sigma_gauss=None, *, n_poses: int | None = None, level: str = "auto",
                                  max_param_sigma: float = 0.003, max_bias_sigma_g: float = 0.005,
                                  max_bias_g: float = 0.5, max_error: float = 0.2,
-                                 iterations: int = 30, dip_tol_deg: float = 0.5) -> AccelCalibration:
-    """:func:`_accel_calibration` (see there), jointly with the field's constant dip only when the
-    dip is constant: when the joint calibration leaves any rest's dip more than ``dip_tol_deg``
+                                 iterations: int = 30, dip_tol_deg: float = 0.5,
+                                 dip_rests=None) -> AccelCalibration:
+    """:func:`_accel_calibration` (see there), jointly with the field's constant dip (of the rests
+    ``dip_rests``, a boolean mask, when given: those known to read the session's one field) only
+    when the dip is constant: when the joint calibration leaves any rest's dip more than ``dip_tol_deg``
     from the common one, or fails where |g| alone succeeds, the field is not the same at every
     rest (a magnet near the bench that stays, iron on the mount) and the calibration is the one
     from |g| alone, with a note: a magnetic offset cannot bend the gravity reference (as in
     :func:`accel_bias_from_rests`)."""
     kw = dict(n_poses=n_poses, level=level, max_param_sigma=max_param_sigma, max_bias_sigma_g=max_bias_sigma_g,
               max_bias_g=max_bias_g, max_error=max_error, iterations=iterations)
-    joint = _accel_calibration(accel, accel_sigma_g, mag, mag_sigma_gauss, **kw)
+    joint = _accel_calibration(accel, accel_sigma_g, mag, mag_sigma_gauss, dip_rests=dip_rests, **kw)
     if mag is None:
         return joint
+    dm = slice(None) if dip_rests is None else np.asarray(dip_rests, bool)
     spread = float("nan")
     if joint.ok and joint.mag_rotation is not None and math.isfinite(joint.dip_deg):
         u = _unit(joint.apply(np.asarray(accel, float)))
         w = _unit(joint.apply_mag(np.asarray(mag, float)))
         ang = np.degrees(np.arcsin(np.clip(-(u * w).sum(axis=1), -1.0, 1.0)))
-        spread = float(np.abs(ang - joint.dip_deg).max())
+        spread = float(np.abs(ang - joint.dip_deg)[dm].max())
         if spread <= dip_tol_deg:
             return joint
     grav = _accel_calibration(accel, accel_sigma_g, None, None, **kw)
@@ -462,7 +468,7 @@ def _accel_calibration(accel: np.ndarray, accel_sigma_g, mag: np.ndarray | None 
                        mag_sigma_gauss=None, *, n_poses: int | None = None, level: str = "auto",
                        max_param_sigma: float = 0.003, max_bias_sigma_g: float = 0.005,
                        max_bias_g: float = 0.5, max_error: float = 0.2,
-                       iterations: int = 30) -> AccelCalibration:
+                       iterations: int = 30, dip_rests=None) -> AccelCalibration:
     """Fit the accelerometer's bias, scale and symmetric misalignment to rest means (n, 3) by the
     constant-|g| constraint (and, with ``mag`` (n, 3), calibrated field means, the constant dip
     and the field's rotation into the accelerometer frame). Levels (``level="auto"``): "full"
@@ -470,7 +476,8 @@ def _accel_calibration(accel: np.ndarray, accel_sigma_g, mag: np.ndarray | None 
     whose parameters come out poorly determined (sigma above ``max_param_sigma`` for scale and
     misalignment, ``max_bias_sigma_g`` for the bias) or implausible falls back to the next lower
     one. Levenberg-Marquardt on whitened residuals, numerical Jacobian; the covariance is scaled
-    by the reduced chi-square when that exceeds 1 (real accelerometers are not exactly linear)."""
+    by the reduced chi-square when that exceeds 1 (real accelerometers are not exactly linear).
+    ``dip_rests``: the rests whose dip enters (a boolean mask; all by default)."""
     a = np.asarray(accel, float)
     n = a.shape[0]
     sa = np.broadcast_to(np.asarray(accel_sigma_g, float), (n,)).copy()
@@ -482,6 +489,10 @@ def _accel_calibration(accel: np.ndarray, accel_sigma_g, mag: np.ndarray | None 
         mu = mraw / bn[:, None]
         sm = np.broadcast_to(np.asarray(mag_sigma_gauss if mag_sigma_gauss is not None else 0.0, float), (n,))
         sd = np.hypot(sa / np.linalg.norm(a, axis=1), sm / bn)
+        if dip_rests is not None:  # the dip equations of those rests alone
+            dm = np.asarray(dip_rests, bool)
+            mu = np.where(dm[:, None], mu, np.nan)
+            sd = np.where(dm, sd, np.nan)
     else:
         mu = sd = None
     if level == "auto":
@@ -539,7 +550,7 @@ def _accel_start(k: int, a, mu, use_mag: bool) -> tuple[np.ndarray, list]:
     if use_mag:
         names += ["dip", "mag_rot_x", "mag_rot_y", "mag_rot_z"]
         v = a - p[:3]
-        p[k] = float(np.median(np.arcsin(np.clip(-(_unit(v) * mu).sum(axis=1), -1, 1))))
+        p[k] = float(np.nanmedian(np.arcsin(np.clip(-(_unit(v) * mu).sum(axis=1), -1, 1))))
     return p, names
 
 
