@@ -184,7 +184,7 @@ def calibrate_references(x: SessionArrays, means: RestMeans, *, calibrate_mag: b
                 rc.notes.append(f"the field changed ({_names(left)}: a magnet near the bench?) and the rest do not "
                                 f"calibrate the magnetometer: every track gravity only")
             return rc
-        found, in_field = _field_check(x, means, rc, rel_tol=mag_rel_tol, dip_tol_deg=mag_dip_tol_deg)
+        found, in_field, fld = _field_check(x, means, rc, rel_tol=mag_rel_tol, dip_tol_deg=mag_dip_tol_deg)
         new = [k for k in found if k not in left]
         if not new:
             break
@@ -193,10 +193,30 @@ def calibrate_references(x: SessionArrays, means: RestMeans, *, calibrate_mag: b
         left[worst] = found[worst][0]
     rc.mag_disturbed = {k: why for k, (why, _) in found.items()}
     if left:
-        n_in = len([ts for ts in x.segments.tracks if ts.name not in left])
-        rc.notes.append(f"the field changed (a magnet near the bench?): {_names(rc.mag_disturbed)} in another field, "
-                        f"gravity only; the magnetometer calibrated on the other {n_in} tracks")
+        rc.notes.append(_field_note(x, means, left, rc.mag_disturbed, in_field, fld))
     return rc
+
+
+def _field_note(x: SessionArrays, means: RestMeans, left: dict, disturbed: dict, in_field: np.ndarray,
+                fld: tuple) -> str:
+    """One line: where the field changed, by how much, whether it stayed, and what was done."""
+    B, D, B0, D0 = fld
+    n_in = len([ts for ts in x.segments.tracks if ts.name not in left])
+    order = sorted(range(len(means.items)), key=lambda i: means.items[i][1].start)
+    m = in_field[order]
+    flips = np.flatnonzero(m[1:] != m[:-1]) + 1
+    out = ~in_field
+    sgn = -1.0 if len(flips) == 1 and m[-1] else 1.0  # changed once: after minus before, else off minus on
+    by = (f"|B| {sgn * (np.median(B[out]) - B0) * 1e3:+.0f} mgauss, dip {sgn * (np.median(D[out]) - D0):+.1f}°"
+          if out.any() else "its rests disagree")
+    go = f"{_names(disturbed)} gravity only"
+    if len(flips) == 1:  # changed once, and stayed
+        at = means.items[order[flips[0]]][0]
+        side = "after" if m[-1] else "before"
+        return (f"the field changed at {at} and stayed ({by}: a magnet left near the bench?): magnetometer "
+                f"calibrated on the {n_in} tracks {side} it; {go}")
+    return (f"the field differed at some rests ({by}: a magnet near the bench for a while?): {go}; "
+            f"magnetometer calibrated on the other {n_in} tracks")
 
 
 def _names(d, most: int = 4) -> str:
@@ -264,16 +284,17 @@ def field_changes(x: SessionArrays, means: RestMeans, refs: ReferenceCalibration
     counts when either rest is off that field, or its two rests disagree with each other. A magnet
     near the bench for a while, or left there for good, so leaves only the tracks of one field in
     the magnetometer's calibration, whichever part of the session is the longer."""
-    found, _ = _field_check(x, means, refs, rel_tol=rel_tol, dip_tol_deg=dip_tol_deg, nsigma=nsigma)
+    found, _, _ = _field_check(x, means, refs, rel_tol=rel_tol, dip_tol_deg=dip_tol_deg, nsigma=nsigma)
     return {k: why for k, (why, _) in found.items()}
 
 
 def _field_check(x: SessionArrays, means: RestMeans, refs: ReferenceCalibration, *, rel_tol: float = 0.01,
-                 dip_tol_deg: float = 0.5, nsigma: float = 5.0) -> tuple[dict, np.ndarray | None]:
+                 dip_tol_deg: float = 0.5, nsigma: float = 5.0) -> tuple[dict, np.ndarray | None, tuple | None]:
     """:func:`field_changes` as {track name: (why, how far off: the largest difference over its
-    limit)}, and the mask of the rests (``means.items``) in the one field (None: no field)."""
+    limit)}, the mask of the rests (``means.items``) in the one field (None: no field), and
+    (every rest's |B| gauss, dip °, the one field's |B| and dip)."""
     if refs.mag_cal is None or len(means.items) < 2:
-        return {}, None
+        return {}, None, None
     sa = np.sqrt(means.accel_sigma_g ** 2 + refs.accel_sys_sigma_g ** 2)
     atts = att.rest_attitudes(refs.accel_g, refs.mag_gauss, sa, means.mag_sigma_gauss)
     B = np.array([a.b_norm_gauss for a in atts])
@@ -287,7 +308,7 @@ def _field_check(x: SessionArrays, means: RestMeans, refs: ReferenceCalibration,
     pairs = [(ts.name, at.get(f"{ts.name}.start"), at.get(f"{ts.name}.end")) for ts in x.segments.tracks]
     pairs = [(n, i, j) for n, i, j in pairs if i is not None and j is not None]
     if not pairs:
-        return {}, None
+        return {}, None, None
     I, J = np.array([i for _, i, _ in pairs]), np.array([j for _, _, j in pairs])
     score = (ok[:, I] & ok[:, J]).sum(axis=1) * (len(B) + 1) + ok.sum(axis=1)
     main = ok[int(np.argmax(score))]
@@ -305,7 +326,7 @@ def _field_check(x: SessionArrays, means: RestMeans, refs: ReferenceCalibration,
         elif pk > 1.0:
             out[name] = (att.magnetic_consistency(atts[i], atts[j], rel_tol=rel_tol, dip_tol_deg=dip_tol_deg,
                                                   nsigma=nsigma) or "its rests' fields differ", float(pk))
-    return out, off <= 1.0
+    return out, off <= 1.0, (B, D, B0, D0)
 
 
 def _calibrate_accel(rc: ReferenceCalibration, means: RestMeans, calibrate_accel: bool, accel_model: str,
@@ -317,10 +338,19 @@ def _calibrate_accel(rc: ReferenceCalibration, means: RestMeans, calibrate_accel
     am, mm = rc.accel_g, rc.mag_gauss
     rc.n_poses = n_poses = int(orientation_groups(am, mm if have_mag else np.tile([1.0, 0.0, 0.0], (len(am), 1)), sa,
                                                   sm, field_known=dip_rests).max() + 1) if len(am) else 0
+    n_level = n_poses
+    if dip_rests is not None and have_mag and len(am) and not np.all(dip_rests):
+        # the one field at some rests only: its dip checks the scale and misalignment at fewer
+        # poses (4 of them pay for the dip and the field's rotation), and |g| = 1 alone at as
+        # many poses as parameters fits them exactly, whatever the misalignment puts there (the
+        # scale 4-22 sigma off, unseen): a level needs one equation more than its parameters
+        dm = np.asarray(dip_rests, bool)
+        n_dip = int(orientation_groups(am[dm], mm[dm], sa[dm], sm[dm]).max() + 1) if dm.any() else 0
+        n_level = min(n_poses, n_poses + max(0, n_dip - 4) - 1)
     if calibrate_accel and accel_model not in ("auto", "bias"):
         raise BenchtoolError(f"accel_model must be 'auto' or 'bias', not {accel_model!r}")
-    if calibrate_accel and accel_model == "auto" and n_poses >= ACCEL_SCALE_MIN_POSES:
-        ac = refcal.accel_calibration_from_rests(am, sa, mm if have_mag else None, sm, n_poses=n_poses,
+    if calibrate_accel and accel_model == "auto" and n_level >= ACCEL_SCALE_MIN_POSES:
+        ac = refcal.accel_calibration_from_rests(am, sa, mm if have_mag else None, sm, n_poses=n_level,
                                                  dip_tol_deg=mag_dip_tol_deg, dip_rests=dip_rests)
         rc.report["accel_calibration"] = ac.to_dict()
         if ac.ok and ac.level in ("scale", "full"):
