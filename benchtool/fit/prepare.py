@@ -167,33 +167,54 @@ def calibrate_references(x: SessionArrays, means: RestMeans, *, calibrate_mag: b
     """The magnetometer (hard and soft iron, :func:`_calibrate_mag`), then the accelerometer
     (:func:`_calibrate_accel`), each applied to the rests' means.
 
-    The magnetometer's ellipsoid is one field's: a track whose rests do not read the session's
-    field (:func:`field_changes`: a magnet put near the bench, for a while or for good) is left
-    out of it and the calibration redone without it (until the set of such tracks stays the
-    same); those tracks go gravity only (``mag_disturbed``). When the tracks of the one field
-    alone do not calibrate the magnetometer, every track is gravity only, and a note says so."""
+    The magnetometer's ellipsoid is one field's: the tracks whose rests do not read the session's
+    field (:func:`field_changes`: a magnet put near the bench, for a while or for good) are left
+    out of it and the calibration redone without them; those tracks go gravity only
+    (``mag_disturbed``), their rests' dip leaves the accelerometer's calibration, and a note says
+    where the field changed and what was done. When the tracks of the one field alone do not
+    calibrate the magnetometer, every track is gravity only, and the note says so."""
+    kw = dict(calibrate_mag=calibrate_mag, calibrate_accel=calibrate_accel, accel_model=accel_model,
+              accel_sys_sigma_g=accel_sys_sigma_g, mag_dip_tol_deg=mag_dip_tol_deg)
+    tol = dict(rel_tol=mag_rel_tol, dip_tol_deg=mag_dip_tol_deg)
+    rc = _references(x, means, {}, None, **kw)
+    if rc.mag_cal is None:
+        return rc
+    found, in_field, fld = _field_check(x, means, rc, **tol)
+    if not found:
+        return rc
+    # not one field. A fit through two fields bends every rest's |B| and dip, so which tracks share
+    # the one field is judged from fits without the parts a magnet makes: a block of tracks from
+    # the start or to the end (a magnet that came, or went, and stayed so), or one track (a
+    # magnet for a while); the one that leaves the most tracks in one field wins
+    names = [ts.name for ts in x.segments.tracks]
+    n = len(names)
+    cands = [names[:j] for j in range(1, n)] + [names[j:] for j in range(1, n)] + [[k] for k in names]
+    score = lambda f: (n - len(f), -sum(v for _, v in f.values()))  # noqa: E731
+    best = (score(found), found, in_field)
+    for c in cands:
+        r = _references(x, means, dict.fromkeys(c, ""), None, **kw)
+        if r.mag_cal is None:
+            continue
+        f, i, _ = _field_check(x, means, r, **tol)
+        if score(f) > best[0]:
+            best = (score(f), f, i)
+    # then the calibration without the tracks the best found, until those stay the same
+    _, found, in_field = best
     left: dict = {}
-    in_field = None
-    for _ in range(len(x.segments.tracks) + 1):
-        rc = _references(x, means, left, in_field, calibrate_mag=calibrate_mag, calibrate_accel=calibrate_accel,
-                         accel_model=accel_model, accel_sys_sigma_g=accel_sys_sigma_g, mag_dip_tol_deg=mag_dip_tol_deg)
-        if rc.mag_cal is None:
-            if left:  # the field changed, and its one field's tracks alone do not calibrate it
-                rc.mag_disturbed = {ts.name: "the field changed during the session and the magnetometer is not "
-                                             "calibrated" for ts in x.segments.tracks}
-                rc.notes.append(f"the field changed ({_names(left)}: a magnet near the bench?) and the rest do not "
-                                f"calibrate the magnetometer: every track gravity only")
+    for _ in range(4):
+        left = {k: why for k, (why, _) in found.items()}
+        rc = _references(x, means, left, in_field, **kw)
+        if rc.mag_cal is None:  # the one field's tracks alone do not calibrate the magnetometer
+            rc.mag_disturbed = {k: "the field changed during the session and the magnetometer is not calibrated"
+                                for k in names}
+            rc.notes.append(f"the field changed ({_names(left)}: a magnet near the bench?) and the rest do not "
+                            f"calibrate the magnetometer: every track gravity only")
             return rc
-        found, in_field, fld = _field_check(x, means, rc, rel_tol=mag_rel_tol, dip_tol_deg=mag_dip_tol_deg)
-        new = [k for k in found if k not in left]
-        if not new:
+        found, in_field, fld = _field_check(x, means, rc, **tol)
+        if all(k in left for k in found):
             break
-        # the worst first: a fit through two fields bends the others' |B| and dip too
-        worst = max(new, key=lambda k: found[k][1])
-        left[worst] = found[worst][0]
     rc.mag_disturbed = {k: why for k, (why, _) in found.items()}
-    if left:
-        rc.notes.append(_field_note(x, means, left, rc.mag_disturbed, in_field, fld))
+    rc.notes.append(_field_note(x, means, left, rc.mag_disturbed, in_field, fld))
     return rc
 
 
