@@ -437,9 +437,11 @@ def test_paper_method_on_simulated_hand_tracks(sim_default):
 
 def test_a_magnet_that_stays_does_not_bend_the_gravity_reference():
     """A simulated 4-track session with a 70 mgauss magnet put near the bench at the second track,
-    left there: the accelerometer bias (from the rests' |g| = 1, the changed dip left out) stays
-    within the reference allowance of the truth and no track is refused for "|g| = 1.05 g" (before: 20 mg off on
-    seed 3, track4 refused on seed 5); the tracks whose field changed go gravity-only, as they must."""
+    left there: the accelerometer bias (from the rests' |g| = 1 and the dip of the rests in the one
+    field) stays within the reference allowance of the truth and no track is refused for "|g| =
+    1.05 g" (before: 20 mg off on seed 3, track4 refused on seed 5); the tracks of the other field
+    go gravity only, as they must (here track1: the magnet's part is the longer), and a note says
+    where the field changed."""
     from benchtool.protocol import decode_bytes
     from benchtool.sources import simulated as sim
 
@@ -449,10 +451,80 @@ def test_a_magnet_that_stays_does_not_bend_the_gravity_reference():
         b = decode_bytes(ses.data).batch
         data = FitData.from_batch(b, segment.from_steps(b, ses.steps))
         ab = data.calibration["accel_bias"]
-        assert ab["ok"] and not ab["mag_used"] and ab["dip_spread_deg"] > 1.0
+        assert ab["ok"], ab
         # within the bias-only model's reference allowance (the unmodelled scale and misalignment
-        # lean on a bias from |g| alone: 2.6 mg on seed 5), not the magnet's 20 mg
+        # lean on the bias: 1.5 mg on seed 5), not the magnet's 20 mg
         err = np.abs(np.array(ab["bias_g"]) - ses.truth.errors.accel_bias_g).max()
         assert err < 1.5 * ACCEL_SYS_SIGMA_G, (seed, err, ab)
         assert not [t.reason for t in data.tracks if t.reason], [t.reason for t in data.tracks]
-        assert any("magnetometer left out" in n for n in data.notes)
+        assert [t.name for t in data.tracks if t.gravity_only] == ["track1"]
+        assert any(n.startswith("the field changed at track2.start and stayed") for n in data.notes), data.notes
+
+
+def _magnet_session(seed: int, tracks: int, magnets=()):
+    """A short simulated session (no warm-up, 20 s static, 15 s tracks) with ``magnets`` near the
+    bench (see :func:`benchtool.sources.simulated.simulate_session`), and its decoded batch."""
+    from benchtool.protocol import decode_bytes
+    from benchtool.sources import simulated as sim
+
+    ses = sim.simulate_session(seed, tracks=tracks, warmup_s=0.0, static_s=20.0, attitude_s=3.0, final_s=3.0,
+                               start_temp_c=34.0, magnets=list(magnets))
+    return ses, decode_bytes(ses.data).batch
+
+
+def _theta_sigma(res):
+    off = ~np.eye(3, dtype=bool)
+    return (np.concatenate([res.bias_dps, res.scale, res.cross[off]]),
+            np.concatenate([res.bias_sigma_dps, res.scale_sigma, res.cross_sigma[off]]))
+
+
+def test_a_magnet_during_one_track_stays_out_of_the_magnetometer_calibration():
+    """A magnet near the bench for the second half of track 2 (seed 2, 4 tracks): track 2 goes
+    gravity only, and its field samples (the Earth's field plus the magnet's) no longer enter the
+    magnetometer's ellipsoid, which was fitted through both fields and bent every other track's
+    heading. Against the magnet-free session of the same seed (track 2 gravity only there too):
+    hard iron within 0.15 mgauss (measured 0.06; before 2.3), soft iron within 0.001 (3e-4; before
+    0.0045), every gyro parameter within 0.35 σ (0.23 σ; before 2.5 σ)."""
+    track_s = 15.0
+    t2_s = 20.0 + 3.0 + track_s  # track 2's start, true time
+    ses0, b0 = _magnet_session(2, 4)
+    ses1, b1 = _magnet_session(2, 4, [(t2_s + track_s / 2, [0.05, -0.05, 0.04], track_s / 2)])
+    d0 = FitData.from_batch(b0, segment.from_steps(b0, ses0.steps))
+    d1 = FitData.from_batch(b1, segment.from_steps(b1, ses1.steps))
+    assert [t.name for t in d1.tracks if t.gravity_only] == ["track2"]
+    assert not [t for t in d0.tracks if t.gravity_only]
+    dh = np.abs(d1.mag_cal.hard_iron_gauss - d0.mag_cal.hard_iron_gauss)
+    assert np.all(dh < 0.15e-3), dh * 1e3
+    assert np.abs(d1.mag_cal.soft_inv - d0.mag_cal.soft_inv).max() < 1e-3
+    d0.tracks[1].gravity_only = True  # what the magnet costs either way: track 2's heading
+    (t0, s0), (t1, _) = _theta_sigma(threed.fit(d0)), _theta_sigma(threed.fit(d1))
+    assert np.all(np.abs(t1 - t0) / s0 < 0.35), np.round((t1 - t0) / s0, 3)
+    note = next(n for n in d1.notes if n.startswith("the field differed at some rests"))
+    assert "track2 gravity only" in note and "calibrated on the other 3 tracks" in note and "\n" not in note
+    assert d1.calibration["mag_calibration"]["tracks_left_out"] == ["track2"]
+
+
+@pytest.mark.parametrize("seed", [1, 4])
+def test_a_magnet_left_near_the_bench_replays_within_three_sigma(tmp_path, seed):
+    """A magnet put near the bench during track 2's motion and left there (4 tracks), the bare
+    dump replayed (no events: the segmenter and the fit decide alone): the field is one field
+    only from track 2's end on, so the magnetometer is calibrated on tracks 3 and 4, tracks 1 and
+    2 go gravity only, a note says so, and every gyro parameter of the profile lies within 3 σ of
+    the truth (measured 1.61 σ on seed 1, 0.82 σ on seed 4; before: 3.39 σ, and on seed 4 every
+    track gravity only, the fit refused)."""
+    from benchtool.replay import format_result, replay_capture
+
+    ses, _ = _magnet_session(seed, 4, [(20.0 + 3.0 + 1.5 * 15.0, [0.05, -0.05, 0.04], None)])
+    dump = tmp_path / "raw.bin"
+    dump.write_bytes(ses.data)
+    rep = replay_capture(dump, save=False)
+    g, gy = rep.profile["gyro"], ses.truth.to_dict()["gyro"]
+    off = ~np.eye(3, dtype=bool)
+    z = np.concatenate([(np.array(g["bias_dps"]) - gy["bias_dps"]) / np.array(g["bias_sigma_dps"]),
+                        (np.array(g["scale"]) - gy["scale"]) / np.array(g["scale_sigma"]),
+                        (np.array(g["cross"]) - np.array(gy["cross"]))[off] / np.array(g["cross_sigma"])[off]])
+    assert np.all(np.abs(z) < 3.0), np.round(z, 2)
+    assert [t.name for t in rep.analysis.fit.tracks if t.gravity_only] == ["track1", "track2"]
+    text = format_result(rep.analysis)
+    line = next(ln for ln in text.splitlines() if ln.startswith("note: the field changed at track2.end and stayed"))
+    assert "calibrated on the 2 tracks after it; track1, track2 gravity only" in line, line

@@ -191,10 +191,14 @@ def calibrate_references(x: SessionArrays, means: RestMeans, *, calibrate_mag: b
     cands = [names[:j] for j in range(1, n)] + [names[j:] for j in range(1, n)] + [[k] for k in names]
     score = lambda f: (n - len(f), -sum(v for _, v in f.values()))  # noqa: E731
     best = (score(found), found, in_field)
-    for c in cands:
-        r = _references(x, means, dict.fromkeys(c, ""), None, **kw)
+    for c in cands:  # the magnetometer refitted alone (the accelerometer's calibration holds: the
+        # field's dip cannot bend it, :func:`benchtool.fit.reference.accel_bias_from_rests`)
+        r = ReferenceCalibration(rc.accel_g, means.mag_gauss, rc.accel_sys_sigma_g, rc.n_poses)
+        _calibrate_mag(r, x, means, dict.fromkeys(c, ""), sigmas=False)
         if r.mag_cal is None:
             continue
+        if rc.accel_cal is not None:
+            r.mag_gauss = rc.accel_cal.apply_mag(r.mag_gauss)
         f, i, _ = _field_check(x, means, r, **tol)
         if score(f) > best[0]:
             best = (score(f), f, i)
@@ -264,7 +268,8 @@ def _references(x: SessionArrays, means: RestMeans, left_out: dict, in_field, *,
     return rc
 
 
-def _calibrate_mag(rc: ReferenceCalibration, x: SessionArrays, means: RestMeans, left_out=()) -> None:
+def _calibrate_mag(rc: ReferenceCalibration, x: SessionArrays, means: RestMeans, left_out=(),
+                   sigmas: bool = True) -> None:
     """Hard and soft iron from the field's samples where the attitude changes (the tracks, rests
     included, but those ``left_out``: another field's): a long static capture is one orientation
     and would swamp them if sampled uniformly in time."""
@@ -282,7 +287,7 @@ def _calibrate_mag(rc: ReferenceCalibration, x: SessionArrays, means: RestMeans,
         mfit = m[:0]
     else:
         mfit = m[lo:hi:max(1, (hi - lo) // 5000)]
-    mc = refcal.mag_ellipsoid_fit(mfit)
+    mc = refcal.mag_ellipsoid_fit(mfit, sigmas=sigmas)
     rc.report["mag_calibration"] = mc.to_dict()
     if left_out:
         rc.report["mag_calibration"]["tracks_left_out"] = list(left_out)
@@ -316,12 +321,13 @@ def _field_check(x: SessionArrays, means: RestMeans, refs: ReferenceCalibration,
     (every rest's |B| gauss, dip °, the one field's |B| and dip)."""
     if refs.mag_cal is None or len(means.items) < 2:
         return {}, None, None
+    # as :func:`benchtool.attitude.rest_attitudes` has them (|B|, dip and their sigmas), without the attitudes
     sa = np.sqrt(means.accel_sigma_g ** 2 + refs.accel_sys_sigma_g ** 2)
-    atts = att.rest_attitudes(refs.accel_g, refs.mag_gauss, sa, means.mag_sigma_gauss)
-    B = np.array([a.b_norm_gauss for a in atts])
-    D = np.array([a.dip_deg for a in atts])
-    sB = np.array([a.sigma_b_norm_gauss for a in atts])
-    sD = np.array([a.sigma_dip_deg for a in atts])
+    a, m = np.asarray(refs.accel_g, float), np.asarray(refs.mag_gauss, float)
+    gn, B = np.linalg.norm(a, axis=1), np.linalg.norm(m, axis=1)
+    D = np.degrees(np.arcsin(np.clip(-(a * m).sum(axis=1) / (gn * B), -1.0, 1.0)))
+    sB = np.asarray(means.mag_sigma_gauss, float)
+    sD = np.degrees(np.hypot(sa / gn, sB / B))
     ok = ((np.abs(B[:, None] - B[None]) <= np.maximum(nsigma * np.hypot(sB[:, None], sB[None]),
                                                        rel_tol * 0.5 * (B[:, None] + B[None])))
           & (np.abs(D[:, None] - D[None]) <= np.maximum(nsigma * np.hypot(sD[:, None], sD[None]), dip_tol_deg)))
@@ -344,9 +350,12 @@ def _field_check(x: SessionArrays, means: RestMeans, refs: ReferenceCalibration,
                if off[k] > 1.0]
         if bad:
             out[name] = ("; ".join(bad) + f"; the session's {B0:.4f} gauss, {D0:.2f}°", float(max(off[i], off[j])))
-        elif pk > 1.0:
-            out[name] = (att.magnetic_consistency(atts[i], atts[j], rel_tol=rel_tol, dip_tol_deg=dip_tol_deg,
-                                                  nsigma=nsigma) or "its rests' fields differ", float(pk))
+        elif pk > 1.0:  # as :func:`benchtool.attitude.magnetic_consistency` says it
+            why = [f"|B| {B[i]:.4f} vs {B[j]:.4f} gauss" if abs(B[i] - B[j]) > max(
+                nsigma * math.hypot(sB[i], sB[j]), rel_tol * 0.5 * (B[i] + B[j])) else "",
+                   f"dip {D[i]:.2f} vs {D[j]:.2f} deg" if abs(D[i] - D[j]) > max(
+                nsigma * math.hypot(sD[i], sD[j]), dip_tol_deg) else ""]
+            out[name] = (", ".join(w for w in why if w), float(pk))
     return out, off <= 1.0, (B, D, B0, D0)
 
 

@@ -126,7 +126,7 @@ def _quadric_sigmas(cal: MagCalibration, p: np.ndarray, Dm: np.ndarray, c0: np.n
 
 
 def mag_ellipsoid_fit(m: np.ndarray, *, min_coverage: float = 0.02, max_hard_gauss: float = 0.3,
-                      max_soft: float = 0.15) -> MagCalibration:
+                      max_soft: float = 0.15, sigmas: bool = True) -> MagCalibration:
     """Least-squares ellipsoid through field samples (N, 3): the general quadric
     ``x^T Q x + 2 u^T x = 1`` (9 linear unknowns), centre ``-Q^-1 u``, shape ``Q`` -> symmetric
     square root. Needs samples over a good part of the sphere of directions (``coverage``);
@@ -165,7 +165,8 @@ def mag_ellipsoid_fit(m: np.ndarray, *, min_coverage: float = 0.02, max_hard_gau
     dm = dirs.mean(axis=0)
     coverage = float(np.linalg.eigvalsh(dirs.T @ dirs / n - np.outer(dm, dm))[0])
     cal = MagCalibration(hard, soft_inv, B, float(np.std(r)), coverage, n, True)
-    _quadric_sigmas(cal, p, Dm, c0, sc)
+    if sigmas:  # (not needed by a trial fit)
+        _quadric_sigmas(cal, p, Dm, c0, sc)
     if coverage < min_coverage:
         cal.ok, cal.reason = False, f"field directions cover too little of the sphere (coverage {coverage:.3f})"
     elif np.linalg.norm(hard) > max_hard_gauss or np.abs(soft_inv - np.eye(3)).max() > max_soft:
