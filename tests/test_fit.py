@@ -528,3 +528,19 @@ def test_a_magnet_left_near_the_bench_replays_within_three_sigma(tmp_path, seed)
     text = format_result(rep.analysis)
     line = next(ln for ln in text.splitlines() if ln.startswith("note: the field changed at track2.end and stayed"))
     assert "calibrated on the 2 tracks after it; track1, track2 gravity only" in line, line
+
+
+def test_a_magnet_that_leaves_no_one_field_says_so(tmp_path):
+    """Three tracks, a magnet left near the bench from track 2's motion on: the Earth's field holds
+    track 1 alone, the magnet's track 3 alone, neither calibrates the magnetometer: every track is
+    gravity only and the refusal says why (one line), not only "gravity-only (magnetic disturbance
+    or no magnetometer)"."""
+    from benchtool.replay import replay_capture
+
+    ses, _ = _magnet_session(1, 3, [(20.0 + 3.0 + 1.5 * 15.0, [0.05, -0.05, 0.04], None)])
+    dump = tmp_path / "raw.bin"
+    dump.write_bytes(ses.data)
+    with pytest.raises(BenchtoolError, match=r"3 gravity-only: the field changed and no one field holds enough "
+                                             r"tracks to calibrate the magnetometer") as e:
+        replay_capture(dump, save=False)
+    assert "\n" not in str(e.value)

@@ -211,8 +211,8 @@ def calibrate_references(x: SessionArrays, means: RestMeans, *, calibrate_mag: b
         if rc.mag_cal is None:  # the one field's tracks alone do not calibrate the magnetometer
             rc.mag_disturbed = {k: "the field changed during the session and the magnetometer is not calibrated"
                                 for k in names}
-            rc.notes.append(f"the field changed ({_names(left)}: a magnet near the bench?) and the rest do not "
-                            f"calibrate the magnetometer: every track gravity only")
+            rc.notes.append("the field changed and no one field holds enough tracks to calibrate the magnetometer "
+                            "(a magnet near the bench?): every track gravity only")
             return rc
         found, in_field, fld = _field_check(x, means, rc, **tol)
         if all(k in left for k in found):

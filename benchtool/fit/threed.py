@@ -428,7 +428,10 @@ def _require_equations(data: FitData, min_tracks: int) -> None:
     if len(used) < min_tracks or n_eq < 9:
         why = [f"{t.name}: {t.reason}" for t in data.tracks if not t.used]
         ngo = sum(1 for t in used if t.gravity_only)
-        if ngo:
+        field = next((n for n in data.notes if n.startswith(("the field changed", "the field differed"))), None)
+        if ngo and field:  # what the magnet did, in the words of the reference calibration's note
+            why.append(f"{ngo} gravity-only: {field.split(' (')[0]} (a magnet near the bench?)")
+        elif ngo:
             why.append(f"{ngo} gravity-only (magnetic disturbance or no magnetometer)")
         raise BenchtoolError(
             f"the 3d fit needs at least {max(min_tracks, 3)} usable tracks (each full-attitude track gives 3 "
