@@ -38,12 +38,17 @@ Reference sensors
     accelerometer's misalignment, a rotation no static test observes, is common to both.
     Without a magnetometer (|B| below :data:`MIN_FIELD_GAUSS`: an imported recording without one
     reads zeros) or where the field is disturbed a track is gravity only (2 equations).
+    The ellipsoid is one field's: a track whose rests are off the session's one field (a magnet
+    near the bench for a while, or left there: :func:`benchtool.fit.prepare.field_changes`) is
+    left out of it, goes gravity only and its rests' dip leaves the accelerometer's calibration;
+    where a magnet stays, the one field is the longer part's, and a note says where it changed.
 
 Track checks (a reason on rejection): "saturation: gyro reached ±300 °/s (N samples)",
 "dropped samples: N in the track" (seq gaps, or a timestamp step much longer than the sample
 period), "no rest at start" / "no rest at end", "|g| = ... at the ... rest" (not still, or the
 accelerometer is off). Flags (kept): "magnetic disturbance (...): gravity only" (field magnitude or
-dip differ between the track's rests: the heading is not trusted, only the tilt is used), "too
+dip differ between the track's rests, or from the session's one field: the heading is not trusted,
+only the tilt is used), "too
 small a rotation (X°): does not inform the scale factors" (the paper's condition; the track is kept
 because it still informs the bias and, for a non-commuting path, the cross-coupling).
 """
