@@ -154,43 +154,143 @@ class ReferenceCalibration:
     accel_cal: refcal.AccelCalibration | None = None
     report: dict = field(default_factory=dict)  # FitData.calibration
     notes: list = field(default_factory=list)
+    # tracks whose rests are not in the session's one field (name -> why): left out of the
+    # magnetometer's calibration, gravity only (:func:`field_changes`)
+    mag_disturbed: dict = field(default_factory=dict)
+    in_field: np.ndarray | None = None  # the rests (``RestMeans.items``) in the one field, when some are not
 
 
 def calibrate_references(x: SessionArrays, means: RestMeans, *, calibrate_mag: bool = True,
                          calibrate_accel: bool = True, accel_model: str = "auto",
-                         accel_sys_sigma_g: float | None = None,
+                         accel_sys_sigma_g: float | None = None, mag_rel_tol: float = 0.01,
                          mag_dip_tol_deg: float = 0.5) -> ReferenceCalibration:
     """The magnetometer (hard and soft iron, :func:`_calibrate_mag`), then the accelerometer
-    (:func:`_calibrate_accel`), each applied to the rests' means."""
+    (:func:`_calibrate_accel`), each applied to the rests' means.
+
+    The magnetometer's ellipsoid is one field's: the tracks whose rests do not read the session's
+    field (:func:`field_changes`: a magnet put near the bench, for a while or for good) are left
+    out of it and the calibration redone without them; those tracks go gravity only
+    (``mag_disturbed``), their rests' dip leaves the accelerometer's calibration, and a note says
+    where the field changed and what was done. When the tracks of the one field alone do not
+    calibrate the magnetometer, every track is gravity only, and the note says so."""
+    kw = dict(calibrate_mag=calibrate_mag, calibrate_accel=calibrate_accel, accel_model=accel_model,
+              accel_sys_sigma_g=accel_sys_sigma_g, mag_dip_tol_deg=mag_dip_tol_deg)
+    tol = dict(rel_tol=mag_rel_tol, dip_tol_deg=mag_dip_tol_deg)
+    rc = _references(x, means, {}, None, **kw)
+    if rc.mag_cal is None:
+        return rc
+    found, in_field, fld = _field_check(x, means, rc, **tol)
+    if not found:
+        return rc
+    # not one field. A fit through two fields bends every rest's |B| and dip, so which tracks share
+    # the one field is judged from fits without the parts a magnet makes: a block of tracks from
+    # the start or to the end (a magnet that came, or went, and stayed so), or one track (a
+    # magnet for a while); the one that leaves the most tracks in one field wins
+    names = [ts.name for ts in x.segments.tracks]
+    n = len(names)
+    cands = [names[:j] for j in range(1, n)] + [names[j:] for j in range(1, n)] + [[k] for k in names]
+    score = lambda f: (n - len(f), -sum(v for _, v in f.values()))  # noqa: E731
+    best = (score(found), found, in_field)
+    for c in cands:  # the magnetometer refitted alone (the accelerometer's calibration holds: the
+        # field's dip cannot bend it, :func:`benchtool.fit.reference.accel_bias_from_rests`)
+        r = ReferenceCalibration(rc.accel_g, means.mag_gauss, rc.accel_sys_sigma_g, rc.n_poses)
+        _calibrate_mag(r, x, means, dict.fromkeys(c, ""), sigmas=False)
+        if r.mag_cal is None:
+            continue
+        if rc.accel_cal is not None:
+            r.mag_gauss = rc.accel_cal.apply_mag(r.mag_gauss)
+        f, i, _ = _field_check(x, means, r, **tol)
+        if score(f) > best[0]:
+            best = (score(f), f, i)
+    # then the calibration without the tracks the best found, until those stay the same
+    _, found, in_field = best
+    left: dict = {}
+    for _ in range(4):
+        left = {k: why for k, (why, _) in found.items()}
+        rc = _references(x, means, left, in_field, **kw)
+        if rc.mag_cal is None:  # the one field's tracks alone do not calibrate the magnetometer
+            rc.mag_disturbed = {k: "the field changed during the session and the magnetometer is not calibrated"
+                                for k in names}
+            rc.notes.append("the field changed and no one field holds enough tracks to calibrate the magnetometer "
+                            "(a magnet near the bench?): every track gravity only")
+            return rc
+        found, in_field, fld = _field_check(x, means, rc, **tol)
+        if all(k in left for k in found):
+            break
+    rc.mag_disturbed = {k: why for k, (why, _) in found.items()}
+    rc.notes.append(_field_note(x, means, left, rc.mag_disturbed, in_field, fld))
+    return rc
+
+
+def _field_note(x: SessionArrays, means: RestMeans, left: dict, disturbed: dict, in_field: np.ndarray,
+                fld: tuple) -> str:
+    """One line: where the field changed, by how much, whether it stayed, and what was done."""
+    B, D, B0, D0 = fld
+    n_in = len([ts for ts in x.segments.tracks if ts.name not in left])
+    order = sorted(range(len(means.items)), key=lambda i: means.items[i][1].start)
+    m = in_field[order]
+    flips = np.flatnonzero(m[1:] != m[:-1]) + 1
+    out = ~in_field
+    sgn = -1.0 if len(flips) == 1 and m[-1] else 1.0  # changed once: after minus before, else off minus on
+    by = (f"|B| {sgn * (np.median(B[out]) - B0) * 1e3:+.0f} mgauss, dip {sgn * (np.median(D[out]) - D0):+.1f}°"
+          if out.any() else "its rests disagree")
+    go = f"{_names(disturbed)} gravity only"
+    if len(flips) == 1:  # changed once, and stayed
+        at = means.items[order[flips[0]]][0]
+        side = "after" if m[-1] else "before"
+        return (f"the field changed at {at} and stayed ({by}: a magnet left near the bench?): magnetometer "
+                f"calibrated on the {n_in} tracks {side} it; {go}")
+    return (f"the field differed at some rests ({by}: a magnet near the bench for a while?): {go}; "
+            f"magnetometer calibrated on the other {n_in} tracks")
+
+
+def _names(d, most: int = 4) -> str:
+    """The first names of ``d``, and how many more."""
+    k = list(d)
+    return ", ".join(k[:most]) + (f" and {len(k) - most} more" if len(k) > most else "")
+
+
+def _references(x: SessionArrays, means: RestMeans, left_out: dict, in_field, *, calibrate_mag: bool,
+                calibrate_accel: bool, accel_model: str, accel_sys_sigma_g: float | None,
+                mag_dip_tol_deg: float) -> ReferenceCalibration:
+    """One pass of :func:`calibrate_references`: the tracks ``left_out`` not in the magnetometer's
+    fit, the dips of the rests ``in_field`` (a mask over ``means.items``; all when None) alone in
+    the accelerometer's."""
     rc = ReferenceCalibration(means.accel_g, means.mag_gauss,
                               ACCEL_SYS_SIGMA_G if accel_sys_sigma_g is None else float(accel_sys_sigma_g), 0)
     if not means.have_mag:
         rc.notes.append(f"no magnetic field measured (|B| < {MIN_FIELD_GAUSS} gauss): every track gravity only")
     if calibrate_mag and means.have_mag:
-        _calibrate_mag(rc, x, means)
-    _calibrate_accel(rc, means, calibrate_accel, accel_model, accel_sys_sigma_g, mag_dip_tol_deg)
+        _calibrate_mag(rc, x, means, left_out)
+    rc.in_field = in_field if rc.mag_cal is not None else None
+    _calibrate_accel(rc, means, calibrate_accel, accel_model, accel_sys_sigma_g, mag_dip_tol_deg, rc.in_field)
     rc.report["n_poses"] = rc.n_poses
     return rc
 
 
-def _calibrate_mag(rc: ReferenceCalibration, x: SessionArrays, means: RestMeans) -> None:
+def _calibrate_mag(rc: ReferenceCalibration, x: SessionArrays, means: RestMeans, left_out=(),
+                   sigmas: bool = True) -> None:
     """Hard and soft iron from the field's samples where the attitude changes (the tracks, rests
-    included): a long static capture is one orientation and would swamp them if sampled uniformly
-    in time."""
+    included, but those ``left_out``: another field's): a long static capture is one orientation
+    and would swamp them if sampled uniformly in time."""
     m = x.mag_gauss
     lo = min(sl.start for _, sl, _ in means.items)
     hi = max(sl.stop for _, sl, _ in means.items)
     spans = [(ts.rest_before or ts.motion or ts.rest_after, ts.rest_after or ts.motion or ts.rest_before)
-             for ts in x.segments.tracks]
+             for ts in x.segments.tracks if ts.name not in left_out]
     spans = [(a0.start, a1.stop) for a0, a1 in spans if a0 is not None and a1 is not None]
     n_span = sum(b - a for a, b in spans)
     if n_span >= 100:
         step = max(1, n_span // 5000)
         mfit = np.concatenate([m[a:b:step] for a, b in spans])
+    elif left_out:  # too little of the one field's data left
+        mfit = m[:0]
     else:
         mfit = m[lo:hi:max(1, (hi - lo) // 5000)]
-    mc = refcal.mag_ellipsoid_fit(mfit)
+    mc = refcal.mag_ellipsoid_fit(mfit, sigmas=sigmas)
     rc.report["mag_calibration"] = mc.to_dict()
+    if left_out:
+        rc.report["mag_calibration"]["tracks_left_out"] = list(left_out)
     if mc.ok:
         rc.mag_cal = mc
         rc.mag_gauss = mc.apply(rc.mag_gauss)
@@ -200,19 +300,88 @@ def _calibrate_mag(rc: ReferenceCalibration, x: SessionArrays, means: RestMeans)
         rc.notes.append(f"magnetometer not self-calibrated: {mc.reason}")
 
 
+def field_changes(x: SessionArrays, means: RestMeans, refs: ReferenceCalibration, *, rel_tol: float = 0.01,
+                  dip_tol_deg: float = 0.5, nsigma: float = 5.0) -> dict:
+    """The tracks whose rests do not read the session's one field: {track name: why}.
+
+    The one field is the one (|B| and dip, from the calibrated means) that most tracks' two rests
+    agree with (then most rests), within :func:`benchtool.attitude.magnetic_consistency`'s limits:
+    ``nsigma`` times the noise and the floors ``rel_tol`` of |B| and ``dip_tol_deg``. A track
+    counts when either rest is off that field, or its two rests disagree with each other. A magnet
+    near the bench for a while, or left there for good, so leaves only the tracks of one field in
+    the magnetometer's calibration, whichever part of the session is the longer."""
+    found, _, _ = _field_check(x, means, refs, rel_tol=rel_tol, dip_tol_deg=dip_tol_deg, nsigma=nsigma)
+    return {k: why for k, (why, _) in found.items()}
+
+
+def _field_check(x: SessionArrays, means: RestMeans, refs: ReferenceCalibration, *, rel_tol: float = 0.01,
+                 dip_tol_deg: float = 0.5, nsigma: float = 5.0) -> tuple[dict, np.ndarray | None, tuple | None]:
+    """:func:`field_changes` as {track name: (why, how far off: the largest difference over its
+    limit)}, the mask of the rests (``means.items``) in the one field (None: no field), and
+    (every rest's |B| gauss, dip °, the one field's |B| and dip)."""
+    if refs.mag_cal is None or len(means.items) < 2:
+        return {}, None, None
+    # as :func:`benchtool.attitude.rest_attitudes` has them (|B|, dip and their sigmas), without the attitudes
+    sa = np.sqrt(means.accel_sigma_g ** 2 + refs.accel_sys_sigma_g ** 2)
+    a, m = np.asarray(refs.accel_g, float), np.asarray(refs.mag_gauss, float)
+    gn, B = np.linalg.norm(a, axis=1), np.linalg.norm(m, axis=1)
+    D = np.degrees(np.arcsin(np.clip(-(a * m).sum(axis=1) / (gn * B), -1.0, 1.0)))
+    sB = np.asarray(means.mag_sigma_gauss, float)
+    sD = np.degrees(np.hypot(sa / gn, sB / B))
+    ok = ((np.abs(B[:, None] - B[None]) <= np.maximum(nsigma * np.hypot(sB[:, None], sB[None]),
+                                                       rel_tol * 0.5 * (B[:, None] + B[None])))
+          & (np.abs(D[:, None] - D[None]) <= np.maximum(nsigma * np.hypot(sD[:, None], sD[None]), dip_tol_deg)))
+    at = {name: i for i, (name, _, _) in enumerate(means.items)}
+    pairs = [(ts.name, at.get(f"{ts.name}.start"), at.get(f"{ts.name}.end")) for ts in x.segments.tracks]
+    pairs = [(n, i, j) for n, i, j in pairs if i is not None and j is not None]
+    if not pairs:
+        return {}, None, None
+    I, J = np.array([i for _, i, _ in pairs]), np.array([j for _, _, j in pairs])
+    score = (ok[:, I] & ok[:, J]).sum(axis=1) * (len(B) + 1) + ok.sum(axis=1)
+    main = ok[int(np.argmax(score))]
+    B0, D0 = float(np.median(B[main])), float(np.median(D[main]))
+    off = np.maximum(np.abs(B - B0) / np.maximum(nsigma * sB, rel_tol * B0),
+                     np.abs(D - D0) / np.maximum(nsigma * sD, dip_tol_deg))
+    pair = np.maximum(np.abs(B[I] - B[J]) / np.maximum(nsigma * np.hypot(sB[I], sB[J]), rel_tol * 0.5 * (B[I] + B[J])),
+                      np.abs(D[I] - D[J]) / np.maximum(nsigma * np.hypot(sD[I], sD[J]), dip_tol_deg))
+    out = {}
+    for (name, i, j), pk in zip(pairs, pair):
+        bad = [f"{where} rest |B| {B[k]:.4f} gauss, dip {D[k]:.2f}°" for k, where in ((i, "start"), (j, "end"))
+               if off[k] > 1.0]
+        if bad:
+            out[name] = ("; ".join(bad) + f"; the session's {B0:.4f} gauss, {D0:.2f}°", float(max(off[i], off[j])))
+        elif pk > 1.0:  # as :func:`benchtool.attitude.magnetic_consistency` says it
+            why = [f"|B| {B[i]:.4f} vs {B[j]:.4f} gauss" if abs(B[i] - B[j]) > max(
+                nsigma * math.hypot(sB[i], sB[j]), rel_tol * 0.5 * (B[i] + B[j])) else "",
+                   f"dip {D[i]:.2f} vs {D[j]:.2f} deg" if abs(D[i] - D[j]) > max(
+                nsigma * math.hypot(sD[i], sD[j]), dip_tol_deg) else ""]
+            out[name] = (", ".join(w for w in why if w), float(pk))
+    return out, off <= 1.0, (B, D, B0, D0)
+
+
 def _calibrate_accel(rc: ReferenceCalibration, means: RestMeans, calibrate_accel: bool, accel_model: str,
-                     accel_sys_sigma_g: float | None, mag_dip_tol_deg: float) -> None:
+                     accel_sys_sigma_g: float | None, mag_dip_tol_deg: float, dip_rests=None) -> None:
     """With enough distinct poses (``accel_model`` "auto") bias, scale and misalignment, else (or when
-    that fails) the bias alone; each applied to the rests' accelerometer means."""
+    that fails) the bias alone; each applied to the rests' accelerometer means. ``dip_rests``: the
+    rests in the session's one field (a mask; all when None): the others' dip does not enter."""
     have_mag, sa, sm = means.have_mag, means.accel_sigma_g, means.mag_sigma_gauss
     am, mm = rc.accel_g, rc.mag_gauss
     rc.n_poses = n_poses = int(orientation_groups(am, mm if have_mag else np.tile([1.0, 0.0, 0.0], (len(am), 1)), sa,
-                                                  sm).max() + 1) if len(am) else 0
+                                                  sm, field_known=dip_rests).max() + 1) if len(am) else 0
+    n_level = n_poses
+    if dip_rests is not None and have_mag and len(am) and not np.all(dip_rests):
+        # the one field at some rests only: its dip checks the scale and misalignment at fewer
+        # poses (4 of them pay for the dip and the field's rotation), and |g| = 1 alone at as
+        # many poses as parameters fits them exactly, whatever the misalignment puts there (the
+        # scale 4-22 sigma off, unseen): a level needs one equation more than its parameters
+        dm = np.asarray(dip_rests, bool)
+        n_dip = int(orientation_groups(am[dm], mm[dm], sa[dm], sm[dm]).max() + 1) if dm.any() else 0
+        n_level = min(n_poses, n_poses + max(0, n_dip - 4) - 1)
     if calibrate_accel and accel_model not in ("auto", "bias"):
         raise BenchtoolError(f"accel_model must be 'auto' or 'bias', not {accel_model!r}")
-    if calibrate_accel and accel_model == "auto" and n_poses >= ACCEL_SCALE_MIN_POSES:
-        ac = refcal.accel_calibration_from_rests(am, sa, mm if have_mag else None, sm, n_poses=n_poses,
-                                                 dip_tol_deg=mag_dip_tol_deg)
+    if calibrate_accel and accel_model == "auto" and n_level >= ACCEL_SCALE_MIN_POSES:
+        ac = refcal.accel_calibration_from_rests(am, sa, mm if have_mag else None, sm, n_poses=n_level,
+                                                 dip_tol_deg=mag_dip_tol_deg, dip_rests=dip_rests)
         rc.report["accel_calibration"] = ac.to_dict()
         if ac.ok and ac.level in ("scale", "full"):
             rc.accel_cal = ac
@@ -234,7 +403,8 @@ def _calibrate_accel(rc: ReferenceCalibration, means: RestMeans, calibrate_accel
         else:
             rc.notes.append(f"accelerometer scale/misalignment not calibrated ({ac.reason or ac.level}); bias only")
     if calibrate_accel and rc.accel_cal is None:
-        ab = refcal.accel_bias_from_rests(am, mm if have_mag else None, sa, sm, dip_tol_deg=mag_dip_tol_deg)
+        ab = refcal.accel_bias_from_rests(am, mm if have_mag else None, sa, sm, dip_tol_deg=mag_dip_tol_deg,
+                                          dip_rests=dip_rests)
         rc.report["accel_bias"] = ab.to_dict()
         if ab.ok:
             rc.accel_g = am - ab.bias_g
@@ -251,7 +421,8 @@ def rest_data(x: SessionArrays, noise: NoiseStats, means: RestMeans, refs: Refer
     t, off, have_mag = x.t_s, x.offset, means.have_mag
     am, mm, sa, sm = refs.accel_g, refs.mag_gauss, means.accel_sigma_g, means.mag_sigma_gauss
     sa_tot = np.sqrt(sa ** 2 + refs.accel_sys_sigma_g ** 2)
-    orient = orientation_groups(am, mm if have_mag else np.tile([1.0, 0.0, 0.0], (len(am), 1)), sa, sm)
+    orient = orientation_groups(am, mm if have_mag else np.tile([1.0, 0.0, 0.0], (len(am), 1)), sa, sm,
+                                field_known=refs.in_field)
     atts = att.rest_attitudes(am, mm if have_mag else None, sa_tot, sm)
     dur = means.duration_s
     out = []
@@ -265,11 +436,12 @@ def rest_data(x: SessionArrays, noise: NoiseStats, means: RestMeans, refs: Refer
 
 
 def track_data(x: SessionArrays, rest_of: dict, *, gyro_range_dps: float, have_mag: bool, g_tol: float = 0.05,
-               mag_rel_tol: float = 0.01, mag_dip_tol_deg: float = 0.5) -> list:
+               mag_rel_tol: float = 0.01, mag_dip_tol_deg: float = 0.5, mag_disturbed: dict | None = None) -> list:
     """Per track (:class:`TrackData`) the integration window (from the last sample of the rest
     before to the first of the rest after), its pre-integration, the reference rotation and its
     covariance between the rests' attitudes, the track checks (:func:`track_checks`) and the
-    magnetic consistency of its rests (else gravity only)."""
+    magnetic consistency of its rests (else gravity only; so too a track in ``mag_disturbed``,
+    :attr:`ReferenceCalibration.mag_disturbed`: its rests are not in the session's one field)."""
     t, g, off = x.t_s, x.gyro_dps, x.offset
     blk = int(min(64, max(1, round(0.02 * x.fs))))
     tracks: list[TrackData] = []
@@ -291,6 +463,8 @@ def track_data(x: SessionArrays, rest_of: dict, *, gyro_range_dps: float, have_m
             cov = ra.attitude.cov + dR.T @ rb.attitude.cov @ dR
             why = att.magnetic_consistency(rb.attitude, ra.attitude, rel_tol=mag_rel_tol,
                                            dip_tol_deg=mag_dip_tol_deg) if have_mag else "no magnetometer"
+            if why is None and mag_disturbed and ts.name in mag_disturbed:
+                why = mag_disturbed[ts.name]
             if why is not None:
                 gravity_only = True
                 flags.append(f"magnetic disturbance ({why}): gravity only" if have_mag else "no magnetometer: gravity only")
@@ -362,10 +536,12 @@ def _interval_means(arrays: list, slices: list) -> list:
 
 
 def orientation_groups(accel: np.ndarray, mag: np.ndarray, accel_sigma_g: np.ndarray, mag_sigma_gauss: np.ndarray,
-                       floor_deg: float = 0.03, nsigma: float = 6.0) -> np.ndarray:
+                       floor_deg: float = 0.03, nsigma: float = 6.0, field_known=None) -> np.ndarray:
     """Group ids of rests taken in the same orientation: gravity and field directions both agree
     within ``nsigma`` of their noise (or ``floor_deg``). Such rests share the accelerometer's
-    systematic error (an error of the sensor in that orientation)."""
+    systematic error (an error of the sensor in that orientation). ``field_known`` (a mask): the
+    rests whose field is the session's; another's field direction says nothing of the orientation,
+    so there gravity alone decides."""
     a = np.asarray(accel, float)
     m = np.asarray(mag, float)
     n = a.shape[0]
@@ -379,6 +555,9 @@ def orientation_groups(accel: np.ndarray, mag: np.ndarray, accel_sigma_g: np.nda
     ta = np.maximum(nsigma * np.hypot(da[:, None], da[None, :]), fl)
     tm = np.maximum(nsigma * np.hypot(dm[:, None], dm[None, :]), fl)
     same = (ang_a <= ta) & (ang_m <= tm)
+    if field_known is not None:
+        kn = np.asarray(field_known, bool)
+        same |= (ang_a <= ta) & ~(kn[:, None] & kn[None, :])
     gid = -np.ones(n, dtype=int)
     k = 0
     for i in range(n):
