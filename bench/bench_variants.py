@@ -49,6 +49,30 @@ from benchtool.sources import simulated as sim
 # the default "datasheet" one (0.001, the gyro's axis-to-axis) is too narrow for a misaligned unit
 PRIOR = "alignment"
 
+# The criteria (the issue's, read as the statistics allow; see the docstring):
+# - every variant on the default procedure's tracks (or more): the held-out error aggregated over
+#   its seeds (RMS fitted / RMS true) within AGGREGATE_LIMIT, and every dump within PER_DUMP_LIMIT;
+# - the shapes with fewer tracks than the default procedure (COVARIANCE_JUDGED) cannot reach that:
+#   their held-out error is judged against what the fit's own covariance predicts, the error the
+#   fitted parameters add (sqrt(fit^2 - true^2)) within ADDED_FACTOR x the predicted ``added``
+#   (every dump, every variant);
+# - every dump gets a profile, and >= 95 % of all parameters lie within 3 sigma of the truth.
+AGGREGATE_LIMIT = 1.3
+PER_DUMP_LIMIT = 2.0
+ADDED_FACTOR = 2.5
+COVARIANCE_JUDGED = ("paper", "few-tracks")
+
+
+def base_of(variant: str) -> str:
+    """The procedure shape a variant is built on (see :mod:`benchtool.sources.simulated.variants`)."""
+    if variant == "paper":
+        return f"paper {sim.procedure_tracks(sim.PAPER_PROCEDURE)}"
+    if variant == "few-tracks":
+        return "fewer"
+    if variant == "many-tracks":
+        return "more"
+    return f"default {sim.procedure_tracks()}"
+
 
 @dataclass
 class Row:
@@ -167,7 +191,9 @@ def decompose(h: sim.HeldOut, theta_fit: np.ndarray, theta_true: np.ndarray, U: 
     return out
 
 
-def run_one(variant: str, seed: int, workdir: Path, prior: str = PRIOR) -> Row:
+def run_one(variant: str, seed: int, workdir: Path, prior: str = PRIOR, continued: bool = True) -> Row:
+    """One dump of ``variant`` / ``seed`` replayed and judged; ``continued=False`` skips the second
+    held-out minute (the same run continued: a reference beside the criterion, not part of it)."""
     t0 = time.perf_counter()
     ses = sim.simulate_variant(variant, seed)
     path = workdir / f"{variant}-{seed}.bin"
@@ -193,17 +219,60 @@ def run_one(variant: str, seed: int, workdir: Path, prior: str = PRIOR) -> Row:
     th_true = e.calibration_truth(float(np.mean(h.temp_c)))
     parts = decompose(h, r.theta, th_true, U, b_static)
     parts["added"] = expected_added_deg(h, th_true, r.covariance, U)
-    hc = sim.held_out_motion(ses, seed, continued=True)
-    bc_true = e.gyro_bias_dps + e.gyro_tempco_dps_per_c * (float(np.mean(hc.temp_c)) - sim.REFERENCE_TEMP_C)
-    cont_fit = attitude_error_rms_deg(hc, K_fit, b_fit, U)
-    cont_true = attitude_error_rms_deg(hc, e.gyro_matrix, bc_true)
+    cont_fit = cont_true = float("nan")
+    if continued:
+        hc = sim.held_out_motion(ses, seed, continued=True)
+        bc_true = e.gyro_bias_dps + e.gyro_tempco_dps_per_c * (float(np.mean(hc.temp_c)) - sim.REFERENCE_TEMP_C)
+        cont_fit = attitude_error_rms_deg(hc, K_fit, b_fit, U)
+        cont_true = attitude_error_rms_deg(hc, e.gyro_matrix, bc_true)
     return Row(variant, seed, out.profile_path is not None and out.profile_path.exists(), "", fs, r.tracks_used,
                float(np.abs(z).max()), int((np.abs(z) >= 3).sum()), z, fit_err, true_err, prior_set_names(r),
                time.perf_counter() - t0, parts, cont_fit, cont_true)
 
 
-def run(variants, seeds, workdir: Path, prior: str = PRIOR) -> list[Row]:
-    return [run_one(v, s, workdir, prior) for v in variants for s in seeds]
+def run(variants, seeds, workdir: Path, prior: str = PRIOR, continued: bool = True, progress=None) -> list[Row]:
+    """:func:`run_one` for every variant and seed; ``progress(row)`` after each (e.g. a line to stderr)."""
+    rows = []
+    for v in variants:
+        for s in seeds:
+            rows.append(run_one(v, s, workdir, prior, continued))
+            if progress is not None:
+                progress(rows[-1])
+    return rows
+
+
+def added_by_fit_deg(r: Row) -> float:
+    """The error the fitted parameters add to the true ones' over the held-out minute,
+    ``sqrt(fit^2 - true^2)`` (0 if the fit did better)."""
+    return math.sqrt(max(0.0, r.held_fit_deg ** 2 - r.held_true_deg ** 2))
+
+
+def verdicts(rows: list[Row]) -> dict:
+    """Per variant: the criterion it is judged by and whether it holds (see the module's limits):
+    ``{"criterion": str, "ok": bool, "why": str}``."""
+    agg = aggregate(rows)
+    out = {}
+    for v in dict.fromkeys(r.variant for r in rows):
+        mine = [r for r in rows if r.variant == v]
+        ok = [r for r in mine if r.profile]
+        bad = []
+        if len(ok) < len(mine):
+            bad.append(f"{len(mine) - len(ok)} without a profile")
+        over = [r.seed for r in ok if r.parts and added_by_fit_deg(r) > ADDED_FACTOR * r.parts["added"]]
+        if over:
+            bad.append(f"fit adds more than {ADDED_FACTOR:g}x its covariance's prediction (seeds {over})")
+        if v in COVARIANCE_JUDGED:
+            crit = f"added <= {ADDED_FACTOR:g}x covariance's"
+        else:
+            crit = f"aggregate <= {AGGREGATE_LIMIT:g}, each <= {PER_DUMP_LIMIT:g}"
+            a = agg.get(v)
+            if a is not None and not a["ratio"] <= AGGREGATE_LIMIT:
+                bad.append(f"aggregate fit/true {a['ratio']:.2f} > {AGGREGATE_LIMIT:g}")
+            each = [r.seed for r in ok if not r.ratio <= PER_DUMP_LIMIT]
+            if each:
+                bad.append(f"per-dump fit/true > {PER_DUMP_LIMIT:g} (seeds {each})")
+        out[v] = {"criterion": crit, "ok": not bad, "why": "; ".join(bad)}
+    return out
 
 
 def table(rows: list[Row]) -> str:
@@ -264,13 +333,28 @@ def aggregate(rows: list[Row]) -> dict:
 
 def aggregate_table(rows: list[Row]) -> str:
     agg = aggregate(rows)
-    out = [f"{'variant':<15}{'dumps':>6}{'tracks':>8}{'RMS fit °':>11}{'RMS true °':>12}{'fit/true':>10}"
-           f"{'median':>8}{'expect':>8}   continued: {'RMS fit °':>10}{'RMS true °':>12}{'fit/true':>10}{'median':>8}"]
+    ver = verdicts(rows)
+    out = [f"{'variant':<15}{'base':>11}{'dumps':>6}{'tracks':>8}{'RMS fit °':>11}{'RMS true °':>12}{'fit/true':>10}"
+           f"{'median':>8}{'expect':>8}  {'criterion':<32}{'holds':<6}"
+           f" continued: {'RMS fit °':>10}{'RMS true °':>12}{'fit/true':>10}{'median':>8}"]
     for v, a in agg.items():
         tr = "-".join(str(x) for x in (a["tracks"][0], a["tracks"][-1])) if len(a["tracks"]) > 1 else str(a["tracks"][0])
-        out.append(f"{v:<15}{a['n']:>6}{tr:>8}{a['fit_rms_deg']:>11.3f}{a['true_rms_deg']:>12.3f}{a['ratio']:>10.2f}"
-                   f"{a['median']:>8.2f}{a['expected']:>8.2f}   {'':>11}{a['cont_fit_rms_deg']:>10.3f}"
+        out.append(f"{v:<15}{base_of(v):>11}{a['n']:>6}{tr:>8}{a['fit_rms_deg']:>11.3f}{a['true_rms_deg']:>12.3f}"
+                   f"{a['ratio']:>10.2f}{a['median']:>8.2f}{a['expected']:>8.2f}  {ver[v]['criterion']:<32}"
+                   f"{'yes' if ver[v]['ok'] else 'NO':<6} {'':>11}{a['cont_fit_rms_deg']:>10.3f}"
                    f"{a['cont_true_rms_deg']:>12.3f}{a['cont_ratio']:>10.2f}{a['cont_median']:>8.2f}")
+    for v in ver:
+        if not ver[v]["ok"]:
+            out.append(f"  {v}: {ver[v]['why']}")
+    few = [v for v in agg if v in COVARIANCE_JUDGED]
+    if few:
+        out.append("")
+        out.append(
+            f"{', '.join(few)}: fewer tracks than the default procedure's {sim.procedure_tracks()}; these shapes cannot "
+            f"reach {AGGREGATE_LIMIT:g}x: their fits' own covariances predict an aggregate fit/true of "
+            + ", ".join(f"{agg[v]['expected']:.2f} ({v})" for v in few)
+            + f" (the 'expect' column), and each is judged against that prediction (fit adds at most "
+              f"{ADDED_FACTOR:g}x the covariance's 'added').")
     return "\n".join(out)
 
 
@@ -299,11 +383,21 @@ def main(argv=None) -> int:
     ap.add_argument("--prior", default=PRIOR, help="replay's --prior (default alignment)")
     ap.add_argument("--decompose", action="store_true",
                     help="also print the held-out error's decomposition (bias, scale, cross from the fit, one at a time)")
+    ap.add_argument("--seed0", type=int, default=0, help="first seed (default 0): seeds seed0 .. seed0 + N - 1")
     a = ap.parse_args(argv)
     variants = [v.strip() for v in a.variants.split(",") if v.strip()]
+    unknown = [v for v in variants if v not in sim.VARIANTS]
+    if unknown:
+        print(f"bench_variants: unknown variant {unknown[0]!r} (choose from {', '.join(sim.VARIANTS)})", file=sys.stderr)
+        return 2
     t0 = time.perf_counter()
+
+    def progress(r: Row) -> None:
+        print(f"  {r.variant} seed {r.seed}: {'profile' if r.profile else 'NO profile'}, fit/true "
+              f"{r.ratio:.2f} ({r.seconds:.0f} s)", file=sys.stderr, flush=True)
+
     with tempfile.TemporaryDirectory() as d:
-        rows = run(variants, range(a.seeds), Path(d), a.prior)
+        rows = run(variants, range(a.seed0, a.seed0 + a.seeds), Path(d), a.prior, progress=progress)
     print(table(rows))
     if a.decompose:
         print()

@@ -70,11 +70,12 @@ def build_parser(command: str | None = None) -> argparse.ArgumentParser:
     p = ps["simulate"]
     p.add_argument("out", metavar="OUT", help="output: a session directory, or a bare byte dump if it ends in .bin")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--tracks", type=int, default=None, help="number of hand-moved tracks (default 3, or the variant's)")
+    p.add_argument("--tracks", type=int, default=None, help="number of hand-moved tracks (default the variant's: paper 3, "
+                                                               "most the default procedure's count)")
     p.add_argument("--serial", default=None, help="unit serial the simulated bridge reports (default from the seed)")
     p.add_argument("--variant", default="paper", metavar="NAME",
                    help="session shape (default paper): paper, warmup, stalled-heater, short-rests, long-tracks, "
-                        "many-tracks, rates, hard-iron, misaligned, dropouts, worst-case")
+                        "few-tracks, many-tracks, rates, hard-iron, misaligned, dropouts, worst-case")
 
     p = ps["stream"]
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")

@@ -72,16 +72,18 @@ from .truth import SampleTruth, SimTruth, TrackTruth
 from .sensor import SimulatedADIS16405
 from .session import (HeldOut, SimSession, held_out_motion, queue_plan, session_plan, simulate_many_pose,
                       simulate_session)
-from .variants import SMPL_PRD_RATES, VARIANTS, simulate_variant, variant_kwargs, variant_unit
+from .variants import (DEFAULT_PROCEDURE, PAPER_PROCEDURE, SMPL_PRD_RATES, VARIANTS, base_tracks, procedure_tracks,
+                       simulate_variant, variant_kwargs, variant_unit)
 from .files import cli_simulate, write_simulated
 from .pty import PtySimulator, cli_stream
 
 __all__ = [
-    'ACCEL_RANGE_G', 'BIAS_WANDER_TAU_S', 'CHUNK_SAMPLES', 'FIRMWARE', 'G0', 'GYRO_CLIP_FACTOR',
-    'HeldOut', 'JITTER_US', 'LATENCY_US', 'MAG_DIP_DEG', 'MAG_FIELD_GAUSS', 'PtySimulator',
+    'ACCEL_RANGE_G', 'BIAS_WANDER_TAU_S', 'CHUNK_SAMPLES', 'DEFAULT_PROCEDURE', 'FIRMWARE', 'G0', 'GYRO_CLIP_FACTOR',
+    'HeldOut', 'JITTER_US', 'LATENCY_US', 'MAG_DIP_DEG', 'MAG_FIELD_GAUSS', 'PAPER_PROCEDURE', 'PtySimulator',
     'REFERENCE_TEMP_C', 'SMPL_PRD_RATES', 'SUPPLY_NOISE_V', 'SampleTruth', 'SimErrors', 'SimSession',
     'SimTruth', 'SimulatedADIS16405', 'TEMP_NOISE_C', 'TEMP_TAU_S', 'TRUTH_GRID_HZ', 'TrackTruth',
-    'VARIANTS', 'cli_simulate', 'cli_stream', 'held_out_motion', 'queue_plan', 'session_plan',
+    'VARIANTS', 'base_tracks', 'cli_simulate', 'cli_stream', 'held_out_motion', 'procedure_tracks', 'queue_plan',
+    'session_plan',
     'simulate_many_pose', 'simulate_session', 'simulate_variant', 'variant_kwargs', 'variant_unit',
     'write_simulated'
 ]

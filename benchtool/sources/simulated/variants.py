@@ -1,6 +1,23 @@
-"""Session variants: the shapes real benches and operators make (:data:`VARIANTS`)."""
+"""Session variants: the shapes real benches and operators make (:data:`VARIANTS`).
+
+Every variant is a shape overlaid on one of the bench's own procedures: its base schedule is the
+default procedure's track count (``procedures/adis16405-simulated-identification.toml``,
+``[tracks] count``, read from the file: :func:`base_tracks`), what the product asks of an
+operator, except ``paper`` (the paper procedure's 3 tracks, ``procedures/adis16405-paper.toml``:
+the paper's shape reproduced) and ``few-tracks`` (5-7: an operator who stops early);
+``many-tracks`` is more than the procedure asks (10-14). The other shape parameters (rests,
+pauses, rates, drops, warm-ups, errors) are the variant's own.
+
+Why the base matters (bench/bench_variants.py): a held-out minute of motion integrated with the
+fitted parameters is within 1.3x of the true parameters' (aggregated over seeds) on the default
+procedure's tracks; on the paper's 3 the scale and cross terms are not determined well enough
+for that (the fit's own covariance predicts 2-5x there, and that is what is measured).
+"""
 
 from __future__ import annotations
+
+import functools
+from pathlib import Path
 
 import numpy as np
 
@@ -17,6 +34,28 @@ from .session import SimSession, simulate_session
 # SMPL_PRD values for every rate the ADIS16405 runs at on its fast time base: 819.2, 546.1, 409.6,
 # 204.8 and 102.4 Hz
 SMPL_PRD_RATES = (0x01, 0x02, 0x03, 0x07, 0x0F)
+
+
+DEFAULT_PROCEDURE = "adis16405-simulated-identification.toml"  # benchtool's own: the variants' base
+PAPER_PROCEDURE = "adis16405-paper.toml"  # the paper's: the "paper" variant's base
+
+
+@functools.lru_cache(maxsize=None)
+def procedure_tracks(name: str = DEFAULT_PROCEDURE) -> int:
+    """``[tracks] count`` of the project's procedure file ``name`` (``procedures/``, beside the
+    package: the project's own copy, whatever the current directory)."""
+    from ...procedure.definition import default_procedure_path, load_procedure
+
+    path = Path(__file__).resolve().parents[3] / "procedures" / name
+    if name == DEFAULT_PROCEDURE and not path.is_file():
+        path = default_procedure_path()
+    return int(load_procedure(path).sections["tracks"].count)
+
+
+def base_tracks(name: str) -> int:
+    """The track count variant ``name`` is built on when it sets none itself: the paper
+    procedure's for ``paper``, the default procedure's for every other."""
+    return procedure_tracks(PAPER_PROCEDURE if name == "paper" else DEFAULT_PROCEDURE)
 
 
 def _var_rng(name: str, seed: int) -> np.random.Generator:
@@ -47,8 +86,12 @@ def _v_long_tracks(r, seed):
     return {"track_s": 25.0, "pauses": int(r.integers(1, 3)), "pause_s": float(r.uniform(1.0, 2.0))}
 
 
-def _v_many_tracks(r, seed):
+def _v_few_tracks(r, seed):
     return {"tracks": int(r.integers(5, 8))}
+
+
+def _v_many_tracks(r, seed):
+    return {"tracks": int(r.integers(10, 15))}
 
 
 def _v_rates(r, seed):
@@ -65,7 +108,7 @@ def _v_misaligned(r, seed):
 
 def _v_dropouts(r, seed):
     fs = adis.nominal_rate_hz(0x01)
-    return {"tracks": 4, "drops": [("static", float(r.uniform(0.3, 0.7)), int(1.5 * fs)),
+    return {"drops": [("static", float(r.uniform(0.3, 0.7)), int(1.5 * fs)),
                                    ("track2", 0.5, int(r.integers(10, 60)))]}
 
 
@@ -73,7 +116,7 @@ def _v_worst(r, seed):
     prd = SMPL_PRD_RATES[int(r.integers(0, len(SMPL_PRD_RATES)))]
     fs = adis.nominal_rate_hz(prd)
     w = float(r.uniform(120.0, 600.0))
-    return {"warmup_s": w, "tracks": 5, "track_s": 25.0, "track_rest_s": 1.0, "attitude_s": 1.0, "final_s": 1.0,
+    return {"warmup_s": w, "track_s": 25.0, "track_rest_s": 1.0, "attitude_s": 1.0, "final_s": 1.0,
             "pauses": 1, "pause_s": float(r.uniform(1.0, 2.0)),
             "drops": [("static", 0.5, int(1.5 * fs)), ("track3", 0.5, int(r.integers(10, 60)))],
             "sensor": {"smpl_prd": prd, "warmup_tau_s": w * float(r.uniform(0.2, 0.35)),
@@ -81,30 +124,36 @@ def _v_worst(r, seed):
             "errors": {"hard_iron_max_gauss": 0.1, "gyro_to_accel_deg": adis.GYRO_TO_ACCEL_ALIGNMENT_DEG}}
 
 
-# name -> (what it makes, parameters from (rng, seed)); each seed draws its own values in the ranges
+# name -> (what it makes, parameters from (rng, seed)); each seed draws its own values in the ranges.
+# Every one but "paper", "few-tracks" and "many-tracks" runs the default procedure's tracks
+# (base_tracks); otherwise the simulator's defaults: 2 min warm-up (tau 25 s), 30 s static, tracks
+# of 15 s (2.5 s rests), 819.2 Hz.
 VARIANTS = {
-    "paper": ("the defaults: 2 min warm-up (tau 25 s), 30 s static, 3 tracks of 15 s, 819.2 Hz", _v_paper),
+    "paper": ("the paper procedure's shape: 2 min warm-up (tau 25 s), 30 s static, its 3 tracks of 15 s, "
+              "819.2 Hz", _v_paper),
     "warmup": ("a warm-up of 1-10 min approaching 34 °C slowly (tau 0.2-0.35 of it), 409.6 Hz", _v_warmup),
     "stalled-heater": ("the heater stalls 0.5-1 °C short of 34 °C", _v_stalled),
     "short-rests": ("1 s rests around 10 s motions", _v_short_rests),
     "long-tracks": ("25 s tracks with 1-2 still pauses of 1-2 s inside the motion", _v_long_tracks),
-    "many-tracks": ("5-7 tracks", _v_many_tracks),
+    "few-tracks": ("5-7 tracks: an operator who stops before the default procedure's count", _v_few_tracks),
+    "many-tracks": ("10-14 tracks: more than the default procedure asks", _v_many_tracks),
     "rates": ("every SMPL_PRD rate: 819.2, 546.1, 409.6, 204.8, 102.4 Hz (by seed)", _v_rates),
     "hard-iron": ("hard iron up to 100 mgauss per axis", _v_hard_iron),
     "misaligned": (f"gyro-to-accelerometer misalignment anywhere inside "
                    f"{adis.GYRO_TO_ACCEL_ALIGNMENT_DEG:g}° (both triads' axis-to-frame)", _v_misaligned),
-    "dropouts": ("a 1.5 s gap in the static capture and a burst of drops in track 2 (4 tracks)", _v_dropouts),
-    "worst-case": ("all of the above at once: slow 2-10 min warm-up stalling short, 1 s rests, 5 tracks of 25 s "
+    "dropouts": ("a 1.5 s gap in the static capture and a burst of drops in track 2", _v_dropouts),
+    "worst-case": ("all of the above at once: slow 2-10 min warm-up stalling short, 1 s rests, tracks of 25 s "
                    "with pauses, a random rate, hard iron, misalignment, a gap and a burst", _v_worst),
 }
 
 
 def variant_kwargs(name: str, seed: int) -> dict:
     """Keyword arguments of :func:`simulate_session` for variant ``name`` and ``seed`` (``errors``
-    already a :class:`SimErrors`)."""
+    already a :class:`SimErrors`; ``tracks`` the variant's own, else :func:`base_tracks`)."""
     if name not in VARIANTS:
         raise BenchtoolError(f"unknown simulator variant {name!r} (choose from {', '.join(VARIANTS)})")
     spec = dict(VARIANTS[name][1](_var_rng(name, seed), int(seed)))
+    spec.setdefault("tracks", base_tracks(name))
     sensor = spec.pop("sensor", {})
     ekw = spec.pop("errors", {})
     spec["errors"] = SimErrors.random(seed, **ekw)
