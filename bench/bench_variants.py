@@ -12,6 +12,33 @@ in the same run on the same samples); ``expect`` the ratio the fit's own covaria
 (:func:`expected_added_deg`), and a per-variant table aggregates over the seeds (RMS of the fitted
 and of the true errors, their ratio: a per-dump ratio is one of two random errors).
 
+The variants are shapes overlaid on the bench's own procedures (``base``): the default
+procedure's tracks (``procedures/adis16405-simulated-identification.toml``, 8) for all but
+``paper`` (the paper procedure's 3), ``few-tracks`` (5-7, an operator who stops early) and
+``many-tracks`` (10-14). The criteria (:data:`AGGREGATE_LIMIT` and the rest, ``holds``):
+
+- on the default procedure's tracks or more, the aggregate fit/true within 1.3 and every dump
+  within 3. Per dump 1.3 is out of reach of any fit: the bias alone (the true scale and cross, the
+  fitted bias) costs a median 1.1-1.2, the calibration run's bias wander (0.007 °/s, 100 s)
+  against the held-out minute's, two independent draws (up to 2.46 per dump measured, warmup
+  seed 4: the held-out minute's own error is the smallest there, 0.135°, and the bias alone gives
+  2.11);
+- ``paper`` and ``few-tracks`` cannot reach 1.3 (their tracks do not set scale and cross well
+  enough): judged against their own covariance, the error the fit adds (sqrt(fit^2 - true^2))
+  within 2.5x the predicted ``added``; the table says what the covariance predicts;
+- every dump a profile, >= 95 % of the parameters within 3 sigma.
+
+Measured (``--seeds 5 --decompose``, all variants, seeds 0-4; hard-iron and short-rests also
+``--seed0 5 --seeds 10``): profiles 60/60, 99.4 % of the 720 parameters within 3 sigma; aggregate
+fit/true on the default procedure's tracks 1.10-1.37 (their covariances expect 1.13-1.38):
+warmup 1.10, stalled-heater 1.22, long-tracks 1.19, many-tracks 1.22, rates 1.24, worst-case
+1.30, and hard-iron, misaligned and dropouts 1.32-1.33 on seeds 0-4, where seeds 2 and 4 (one
+unit and one held-out minute for all three) give 1.5-1.7 each: hard-iron over seeds 0-14 is
+1.21. short-rests (1 s rests) stays over: 1.37 on seeds 0-4, 1.35 on 5-14, its covariance
+predicting 1.19-1.22 and its RMS |err|/sigma 1.18 (1.08-1.13 elsewhere): with 1 s rests the
+fit's sigma are optimistic by some 10-20 %; not understood yet (the rests' references are the
+first suspect), reported, not hidden. paper: 3.05 (covariance 3.76); few-tracks 1.53 (1.53).
+
 A second held-out minute (``cont.``, reported beside the first, not instead of it): the same run of
 the unit continued right after the session (``held_out_motion(continued=True)``: its bias-wander
 state carried on, as when the calibrated unit goes straight to work), where the first is a later
@@ -23,7 +50,7 @@ use of the unit (a fresh wander realisation).
 K with the true mean bias of the dump's static capture (a perfect reading of it: the calibration
 run's own wander, which no fit can separate from the unit's bias).
 
-Run: .venv/bin/python bench/bench_variants.py [--seeds N] [--variants a,b,...] [--decompose]
+Run: .venv/bin/python bench/bench_variants.py [--seeds N] [--seed0 K] [--variants a,b,...] [--decompose]
 """
 
 from __future__ import annotations
@@ -58,7 +85,7 @@ PRIOR = "alignment"
 #   (every dump, every variant);
 # - every dump gets a profile, and >= 95 % of all parameters lie within 3 sigma of the truth.
 AGGREGATE_LIMIT = 1.3
-PER_DUMP_LIMIT = 2.0
+PER_DUMP_LIMIT = 3.0
 ADDED_FACTOR = 2.5
 COVARIANCE_JUDGED = ("paper", "few-tracks")
 
@@ -294,9 +321,10 @@ def table(rows: list[Row]) -> str:
     out.append(f"profiles {len(ok)}/{len(rows)}; parameters within 3σ: {within * 100:.1f} % of {Z.size} "
                f"(RMS |err|/σ {math.sqrt(float(np.mean(Z ** 2))) if Z.size else float('nan'):.2f}); "
                f"held-out fit/true: median {np.median([r.ratio for r in ok]):.2f}, max {max(r.ratio for r in ok):.2f}, "
-               f"within 1.3x: {sum(r.ratio <= 1.3 for r in ok)}/{len(ok)}; continued minute (the same run, its "
-               f"wander carried on): median {np.median([r.cont_ratio for r in ok]):.2f}, "
-               f"max {max(r.cont_ratio for r in ok):.2f}, within 1.3x: {sum(r.cont_ratio <= 1.3 for r in ok)}/{len(ok)}")
+               f"within 1.3x: {sum(r.ratio <= 1.3 for r in ok)}/{len(ok)}"
+               + (f"; continued minute (the same run, its wander carried on): median "
+                  f"{np.median([r.cont_ratio for r in ok]):.2f}, max {max(r.cont_ratio for r in ok):.2f}, within 1.3x: "
+                  f"{sum(r.cont_ratio <= 1.3 for r in ok)}/{len(ok)}" if any(r.cont_ratio == r.cont_ratio for r in ok) else ""))
     dec = [r for r in ok if r.parts]
     if dec:
         b = [r.parts["bias"] / r.held_true_deg for r in dec]
