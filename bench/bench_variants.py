@@ -28,16 +28,18 @@ procedure's tracks (``procedures/adis16405-simulated-identification.toml``, 8) f
   within 2.5x the predicted ``added``; the table says what the covariance predicts;
 - every dump a profile, >= 95 % of the parameters within 3 sigma.
 
-Measured (``--seeds 5 --decompose``, all variants, seeds 0-4; hard-iron and short-rests also
-``--seed0 5 --seeds 10``): profiles 60/60, 99.4 % of the 720 parameters within 3 sigma; aggregate
-fit/true on the default procedure's tracks 1.10-1.37 (their covariances expect 1.13-1.38):
-warmup 1.10, stalled-heater 1.22, long-tracks 1.19, many-tracks 1.22, rates 1.24, worst-case
-1.30, and hard-iron, misaligned and dropouts 1.32-1.33 on seeds 0-4, where seeds 2 and 4 (one
-unit and one held-out minute for all three) give 1.5-1.7 each: hard-iron over seeds 0-14 is
-1.21. short-rests (1 s rests) stays over: 1.37 on seeds 0-4, 1.35 on 5-14, its covariance
-predicting 1.19-1.22 and its RMS |err|/sigma 1.18 (1.08-1.13 elsewhere): with 1 s rests the
-fit's sigma are optimistic by some 10-20 %; not understood yet (the rests' references are the
-first suspect), reported, not hidden. paper: 3.05 (covariance 3.76); few-tracks 1.53 (1.53).
+Measured (``--seeds 5 --decompose``, all variants, seeds 0-4, 900 s; then ``--seed0 5 --seeds 10``
+of hard-iron, short-rests, misaligned, dropouts and worst-case): profiles 60/60, 99.4 % of the 720
+parameters within 3 sigma (RMS |err|/sigma 1.10); aggregate fit/true on the default procedure's
+tracks or more, seeds 0-4, 1.10-1.37 (their covariances expect 1.13-1.38): warmup 1.10,
+stalled-heater 1.22, long-tracks 1.19, many-tracks 1.22, rates 1.24, worst-case 1.30, and
+hard-iron, misaligned and dropouts 1.32-1.33, where seeds 2 and 4 (one unit and one held-out
+minute for all three) give 1.5-1.7 each; over seeds 0-14 hard-iron 1.21, misaligned 1.21,
+dropouts 1.18, worst-case 1.12. short-rests (1 s rests) stays over: 1.37 on seeds 0-4, 1.35 over
+0-14, its covariance predicting 1.19-1.22 and its RMS |err|/sigma 1.18 on seeds 5-14 (1.01-1.02 for
+the other four on those seeds): with 1 s rests the fit's sigma are optimistic by some 10-20 %; not understood yet
+(the rests' reference attitudes are the first suspect), reported, not hidden. paper: 3.05 (its
+covariance expects 3.76); few-tracks 1.53 (1.53).
 
 A second held-out minute (``cont.``, reported beside the first, not instead of it): the same run of
 the unit continued right after the session (``held_out_motion(continued=True)``: its bias-wander

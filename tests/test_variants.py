@@ -18,18 +18,18 @@ minute (sqrt(fit^2 - true^2)) is within 2.5x of what the fit's own covariance pr
 parameters'. On the default procedure's tracks or more: the held-out error aggregated over the
 dumps (RMS fitted / RMS true, bench_variants.aggregate) within 1.3x, and each dump within 3x.
 
-Why aggregated, and why not for paper and few-tracks (the bench's figures, ``--seeds 5`` for
-every variant, seeds 5-14 of two more): the bias alone costs a median 1.1-1.2 per dump, the
+Why aggregated, and why not for paper and few-tracks (the bench's figures, ``--seeds 5`` of
+every variant, seeds 5-14 of five): the bias alone costs a median 1.1-1.2 per dump, the
 calibration run's bias wander (0.007 °/s, 100 s) against the held-out minute's, two independent
 draws no fit can separate; so a per-dump 1.3x is out of reach of any fit (measured up to 2.46,
 warmup seed 4, where the held-out minute's own error is the smallest, 0.135°: the bias alone
 gives 2.11 there). Per variant over seeds 0-4 the default-base variants measure 1.10-1.37
-(expected from the covariances 1.13-1.38); hard-iron over seeds 0-14 1.21. short-rests (1 s
-rests) stays over: 1.37 over seeds 0-4, 1.35 over 5-14, where its covariance predicts 1.19-1.22
-(its RMS |err|/σ 1.18, against 1.08-1.13 elsewhere: the fit's σ are optimistic with 1 s rests;
-the bench reports it, left to be understood). The paper's 3 tracks cannot set scale and cross
-well enough: 3.05 aggregate (covariance: 3.76); few-tracks 1.53 (1.53): both judged against
-their covariance only.
+(expected from the covariances 1.13-1.38); over seeds 0-14 hard-iron 1.21, misaligned 1.21,
+dropouts 1.18, worst-case 1.12. short-rests (1 s rests) stays over: 1.35 over seeds 0-14, where
+its covariance predicts 1.19-1.22 (the fit's σ optimistic with 1 s rests: reported by the bench,
+left to be understood). The paper's 3 tracks cannot set scale and cross well enough: 3.05
+aggregate (covariance: 3.76); few-tracks 1.53 (1.53): both judged against their covariance only.
+Here the 14 dumps on the default procedure's tracks pool to 1.22.
 
 Cost: the dumps are shared by the per-variant tests and the pooled one (a file cache in the run's
 temporary directory, every xdist worker's, locked per dump): each is simulated and replayed once.
