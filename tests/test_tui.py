@@ -208,7 +208,12 @@ def test_unplugged_cable_shows_a_message_and_reconnects(tmp_path):
             t0 = time.monotonic()
             bench.unplug()
             slept, n = 0.0, 0  # how long the test's own 30 ms pauses took: how starved this process is
-            while "disconnected" not in screen_text(app):
+
+            def whole(text):  # the message whole: what happened, what is kept, what to do
+                t = " ".join(text.split())
+                return "disconnected" in t and "capture so far is kept" in t and "r: reconnect" in t
+
+            while not whole(screen_text(app)):
                 assert time.monotonic() - t0 < HANG_S, f"no disconnected message in {HANG_S:g} s"
                 a = time.monotonic()
                 await pilot.pause(0.03)
@@ -234,7 +239,7 @@ def test_unplugged_cable_shows_a_message_and_reconnects(tmp_path):
     # says "disconnected"); a machine that runs this process's own 30 ms polls k times slower gets
     # k times that (a quiet machine: k about 1)
     assert seen["dt"] < 2.0 * max(1.0, seen["slowdown"]), seen
-    assert "capture so far is kept" in seen["text"] and "r: reconnect" in seen["text"]
+    assert "capture so far is kept" in _collapse(seen["text"]) and "r: reconnect" in _collapse(seen["text"])
     ev = events_of(tmp_path / "cap")
     st = [e for e in ev if e["event"] == "step_end" and e["step"] == "static"]
     assert st[0]["outcome"] == "redo" and "link lost" in st[0]["reason"] and st[-1]["outcome"] == "pass"
