@@ -126,7 +126,9 @@ def test_whole_session_with_a_rejected_track_redone(tmp_path):
 
     async def on_failed(pilot, st):
         assert st.step == "tracks", st.message
-        seen["rejected"] = screen_text(app)
+        # the rejection as drawn (the app draws the engine's state a moment after it changes)
+        await wait_on(pilot, lambda: "REJECTED" in screen_text(app), f"the rejection drawn ({st.message})")
+        seen.setdefault("rejected", screen_text(app))
         await press(pilot, "r")
 
     async def run():
