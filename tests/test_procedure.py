@@ -592,3 +592,46 @@ def test_heater_far_off_target_does_not_go_on(tmp_path, monkeypatch):
     eng, shown = _warmup_run(tmp_path, monkeypatch, target_temp_c=30.0, warmup_tau_s=20.0, max_s=300)
     w = eng.step("warmup")
     assert w.status == "running" and "stalled" in w.message and "check the heater" in w.message
+
+
+def test_track_ending_in_an_earlier_pose_is_marginal_and_says_turn_to_a_new_attitude(tmp_path):
+    """Track 3 undoes track 2 (the hand turns it back): it ends where track 1 ended. The track check
+    says so when it judges the end rest (marginal: the rotation is large, the pose adds nothing to
+    the accelerometer's calibration); fresh poses pass; a procedure's low limit rejects it; the
+    guidance for more tracks asks for a new attitude."""
+    proc = load_procedure(short_procedure(tmp_path / "p.toml", tracks={"count": 3}))
+    eng, feed, sen, cw = _sync_engine(tmp_path, proc, plan=["normal", "normal", "back"])
+    feed.run(eng, until=lambda e: len(e.accepted_tracks) >= 3, max_s=200)
+    tr = eng.step("tracks")
+    ends = [e for e in events_of(tmp_path / "cap") if e["event"] == "step_end" and e.get("kind") == "track"]
+    pose = {e["step"]: next(m for m in e["measurements"] if m["name"] == "new_pose_deg") for e in ends}
+    # the truth: track 3's end attitude is track 1's (the reverse of track 2's motion)
+    t1, _, t3 = sen.tracks[:3]
+    assert np.allclose(t3.q_end, t1.q_end, atol=1e-9) or np.allclose(t3.q_end, -t1.q_end, atol=1e-9)
+    assert pose["track1"]["outcome"] == pose["track2"]["outcome"] == "pass"
+    assert pose["track1"]["value"] > 30 and pose["track2"]["value"] > 30
+    assert pose["track3"]["outcome"] == "marginal" and pose["track3"]["value"] < 1.0, pose["track3"]
+    assert ends[-1]["outcome"] == "pass" and ends[-1]["result"] == "marginal" and ends[-1]["rotation_deg"] > 60
+    note = tr.reports[-1]["note"]
+    assert note.startswith("ended where track 1 ended (") and note.endswith("turn to a new attitude next")
+    assert [r["note"] for r in tr.reports[:2]] == ["", ""]
+    t3_log = next(x for x in eng.log if x["message"].startswith("Track 3 accepted"))  # the --auto log's line
+    assert any("new pose" in n and "track 1 ended" in n for n in t3_log["notes"]), t3_log
+    # the line fits an 80x24 panel (78 columns) whatever the pose it names
+    from benchtool.procedure import analysis as an
+
+    for where in ("the static capture was", "it started", "track 10 ended"):
+        assert len("  " + an.pose_note(where, 99.9)) <= 78
+    # the fit's guidance for more tracks asks for a new attitude
+    b = eng.batch(0, eng.n)
+    short = an.fit_shortfall(b, [eng.fit_static()] + eng.accepted_tracks[:2], target_temp_c=proc.warmup.target_temp_c,
+                             min_tracks=3, extra_left=2)
+    assert "one more track to a new attitude, turning mostly about" in short, short
+    cw.close()
+    # a procedure that requires new poses rejects the repeat (same data, judged again)
+    strict = load_procedure(short_procedure(tmp_path / "s.toml", tracks={"limits": {"new_pose_deg": {"low": 5.0}}}))
+    st = eng.fit_static()
+    chk = an.check_track(eng.batch(st["start"], eng.n), st["start"], st, eng.accepted_tracks[2], procedure=strict,
+                         gyro_range_dps=300.0, initial=eng.initial_attitude, dropped=0,
+                         poses=tr.earlier_poses()[1:])
+    assert not chk.accepted and chk.reason.startswith("no new pose: new pose"), chk.reason

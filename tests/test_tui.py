@@ -481,7 +481,7 @@ def test_pilot_magnetic_disturbance_shown_at_the_attitude_and_in_a_track(tmp_pat
     assert "MAGNETIC DISTURBANCE" in t and "k Keep gravity-only" in t and "Gravity-only costs" in t
     f = _collapse(seen["fit"])
     # 3 tracks, one gravity-only: 8 of the 9 equations; the fit says so in one sentence and asks for a track
-    assert seen["fit_status"] == "failed" and "8 of the 9 equations" in f and "one more track, turning mostly about" in f
+    assert seen["fit_status"] == "failed" and "8 of the 9 equations" in f and "one more track to a new attitude, turning mostly about" in f
     assert "e Extra track" in f
 
 
@@ -584,3 +584,38 @@ def test_pilot_small_defects_of_the_first_trial(tmp_path):
     st = seen["save_state"]
     text, _ = asyncio.run(_render(dataclasses.replace(st, link=dict(st.link, status="stopped"))))
     assert "recording complete" in text and "stopped" not in text
+
+
+def test_track_back_to_an_earlier_pose_says_so_in_one_line(tmp_path):
+    """Track 3 undoes track 2 and ends where track 1 ended: the tracks panel says so in one line
+    that fits 80x24 as soon as the track is judged (accepted: the rotation is large). The session
+    runs headless on the deterministic feed (cheap); the state it reaches is rendered."""
+    proc = load_procedure(short_procedure(tmp_path / "p.toml", tracks={"count": 3}))
+    sen = SimulatedADIS16405(1)
+    cw = CaptureWriter(tmp_path / "cap")
+    eng = Engine(proc, cw, profiles_dir=tmp_path / "profiles", hand=SimulatedHand(sen, ["normal", "normal", "back"]),
+                 auto=False, emit_interval_s=0.0)
+    seen = {}
+
+    def operator(e):
+        st = e.latest
+        if st is None or seen:
+            return
+        if len(e.accepted_tracks) >= 3:
+            seen["st"] = st
+        elif "start" in st.commands:
+            e.handle_command("start")
+        elif st.status == "done" and "next" in st.commands:
+            e.handle_command("next")
+
+    SimFeed(sen, cw).run(eng, until=lambda e: bool(seen), max_s=300, commands=operator)
+    eng.handle_command("abort")
+    cw.close()
+    st = seen["st"]
+    assert st.step == "tracks" and st.status == "done"
+    text, _ = asyncio.run(_render(dataclasses.replace(st, capture_path="captures/x")))
+    lines = text.splitlines()
+    assert len(lines) == SIZE[1] and all(len(x) <= SIZE[0] for x in lines), text
+    hit = [x for x in lines if "ended where track 1 ended (" in x]
+    assert len(hit) == 1 and "turn to a new attitude next" in hit[0], text
+    assert "✓ track 3 #1" in text and _collapse(st.message) in _collapse(text)

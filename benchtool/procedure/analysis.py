@@ -16,7 +16,7 @@ import numpy as np
 
 from .. import BenchtoolError
 from ..batch import SampleBatch
-from .measure import FAIL, Limit, Measurement
+from .measure import FAIL, PASS, Limit, Measurement
 
 AXES = "xyz"
 # cross-coupling parameter order of benchtool.fit.common: xy xz yx yz zx zy (row i, column j)
@@ -81,11 +81,49 @@ class TrackCheck:
     peak_dps: float
     notes: list = field(default_factory=list)
     magnetic: str | None = None  # a magnetic disturbance at the track's rests (the operator decides)
+    end_accel_g: np.ndarray | None = None  # the end rest's mean specific force (body, g): its pose
+    pose_note: str = ""  # the end rest repeats an earlier pose: one line for the operator
+
+
+# the end rest's gravity direction within this of an earlier rest's: the same pose again (marginal)
+# unless the procedure's tracks.limits.new_pose_deg says otherwise. A unit put back on the same face
+# of a flat bench comes within a degree or two; of 400 tracks the simulated hand plans from fresh
+# poses (seeds 1-40, 10 tracks each), 1.5 % end within 5° of an earlier rest, 3.5 % within 10°.
+NEW_POSE_LIMIT = Limit(low=0.0, marginal_low=5.0)
+
+
+def _angle_deg(a, b) -> float:
+    a = np.asarray(a, float)
+    b = np.asarray(b, float)
+    c = float(a @ b) / max(float(np.linalg.norm(a) * np.linalg.norm(b)), 1e-300)
+    return math.degrees(math.acos(max(-1.0, min(1.0, c))))
+
+
+def nearest_pose(accel_g, poses) -> tuple[str, float] | None:
+    """(label, angle °) of the earlier pose whose gravity direction (the rests' mean specific force,
+    body frame) is nearest ``accel_g``'s; ``poses``: [(label, accel mean g)]. The accelerometer's
+    calibration sees only that direction: a turn about the vertical gives it nothing new."""
+    best = None
+    for label, g in poses or ():
+        if g is None:
+            continue
+        d = _angle_deg(accel_g, g)
+        if best is None or d < best[1]:
+            best = (label, d)
+    return best
+
+
+def pose_note(where: str, angle_deg: float) -> str:
+    """The one line (≤ 78 characters: an 80x24 panel) for a track that ended in an earlier pose."""
+    return f"ended where {where} ({angle_deg:.1f}° off): turn to a new attitude next"
 
 
 def check_track(batch: SampleBatch, base: int, static_step: dict, track_step: dict, *, procedure,
-                gyro_range_dps: float, initial: dict | None, dropped: int) -> TrackCheck:
-    """Judge one track attempt against the procedure's limits (see the procedure's [tracks])."""
+                gyro_range_dps: float, initial: dict | None, dropped: int, poses=None) -> TrackCheck:
+    """Judge one track attempt against the procedure's limits (see the procedure's [tracks]).
+    ``poses``: the session's earlier rests as [(where, mean specific force g)] ("track 2 ended", "the
+    static capture was"): an end rest in one of them again is judged by ``new_pose_deg`` (default
+    :data:`NEW_POSE_LIMIT`, marginal: the accelerometer's calibration needs distinct poses)."""
     tp = procedure.tracks
     lim = tp.limits
     ms: list[Measurement] = []
@@ -103,6 +141,7 @@ def check_track(batch: SampleBatch, base: int, static_step: dict, track_step: di
     reason_fit = ""
     notes: list = []
     rb_s = ra_s = 0.0
+    end_accel = start_accel = None
     try:
         seg, fd = fit_data(batch, [static_step, track_step], procedure.warmup.target_temp_c, base)
         ts = seg.tracks[0]
@@ -114,6 +153,10 @@ def check_track(batch: SampleBatch, base: int, static_step: dict, track_step: di
         reason_fit = td.reason or ""
         notes = [f for f in td.flags]
         rests = [r for r in (td.rest_before, td.rest_after) if r is not None]
+        if td.rest_after is not None:
+            end_accel = np.asarray(td.rest_after.accel_mean_g, float)
+        if td.rest_before is not None:
+            start_accel = np.asarray(td.rest_before.accel_mean_g, float)
     except BenchtoolError as e:
         reason_fit = str(e)
         rests = []
@@ -142,6 +185,17 @@ def check_track(batch: SampleBatch, base: int, static_step: dict, track_step: di
     if "rotation_deg" in lim:
         ms.append(Measurement.judge("rotation_deg", rot, "°", lim["rotation_deg"], label="rotation", fmt=".1f",
                                     note="too small a rotation: turn the sensor further (scale needs large angles)"))
+    note = ""
+    if end_accel is not None and (poses or start_accel is not None):
+        near = nearest_pose(end_accel, ([("it started", start_accel)] if start_accel is not None else [])
+                            + list(poses or []))
+        if near is not None:
+            plim = lim.get("new_pose_deg", NEW_POSE_LIMIT)
+            m = Measurement.judge("new_pose_deg", near[1], "°", plim, label="new pose", fmt=".1f",
+                                  note=f"no new pose: {pose_note(*near)}")
+            ms.append(m)
+            if m.outcome != PASS:
+                note = pose_note(*near)
     magnetic = None
     mag = [m for m in ms if m.name in MAGNETIC and m.outcome == FAIL]
     if mag:
@@ -153,10 +207,10 @@ def check_track(batch: SampleBatch, base: int, static_step: dict, track_step: di
             reason += f" (limit {bad.limit_text()})"
         if bad.name == "peak_rate_dps":
             reason = saturation_reason(peak, rng, bad.limit_text())
-        return TrackCheck(False, reason, ms, rot, peak, notes, magnetic)
+        return TrackCheck(False, reason, ms, rot, peak, notes, magnetic, end_accel, note)
     if reason_fit:
-        return TrackCheck(False, reason_fit, ms, rot, peak, notes, magnetic)
-    return TrackCheck(True, "", ms, rot, peak, notes, magnetic)
+        return TrackCheck(False, reason_fit, ms, rot, peak, notes, magnetic, end_accel, note)
+    return TrackCheck(True, "", ms, rot, peak, notes, magnetic, end_accel, note)
 
 
 MAGNETIC = ("b_change_rel", "dip_change_deg")
@@ -396,7 +450,8 @@ def prior_advice(res) -> str | None:
     names = labels_of(ps)
     if axis is None:
         return f"set by the prior, not the data (P): {names}"
-    return f"set by the prior, not the data (P): {names}; an extra track turning mostly about {axis.upper()} lets the data set them"
+    return (f"set by the prior, not the data (P): {names}; an extra track to a new attitude, turning mostly "
+            f"about {axis.upper()}, lets the data set them")
 
 
 def fit_measurements(res, procedure) -> list:
@@ -496,7 +551,8 @@ def fit_shortfall(batch: SampleBatch, steps: list[dict], *, target_temp_c: float
                   extra_left: int, auto: bool = False) -> str | None:
     """None if the tracks give the 3-D fit enough to run, else one sentence: what is missing and
     what to do, e.g. "3 tracks give 8 of the 9 equations the fit needs (track2 gravity-only:
-    magnetic disturbance): one more track, turning mostly about Y (e: extra track)."."""
+    magnetic disturbance): one more track to a new attitude, turning mostly about Y (e: extra
+    track)."."""
     try:
         _, fd = fit_data(batch, steps, target_temp_c, 0)
     except BenchtoolError:
@@ -521,7 +577,8 @@ def fit_shortfall(batch: SampleBatch, steps: list[dict], *, target_temp_c: float
     except Exception:  # noqa: BLE001
         axis = None
     turn = f", turning mostly about {axis.upper()}" if axis else ""
-    todo = f"{'one more track' if more == 1 else f'{more} more tracks'}{turn}"
+    # each to a new attitude: the accelerometer's references are calibrated from the distinct poses
+    todo = f"{'one more track' if more == 1 else f'{more} more tracks'} to a new attitude{turn}"
     if extra_left >= more:
         todo += "" if auto else " (e: extra track)"
     else:

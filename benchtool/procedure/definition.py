@@ -18,7 +18,7 @@ from .measure import Limit
 
 SCHEMA = "benchtool.procedure/1"
 DEFAULT_NAME = "adis16405-simulated-identification.toml"
-HAND_KINDS = ("normal", "saturating", "small", "none")
+HAND_KINDS = ("normal", "saturating", "small", "none", "back")
 FIT_METHODS = ("3d", "paper", "none")  # "none": no fit and no profile (e.g. a noise run)
 
 # section -> {key: (kind, default)}; kind: "pos" number > 0, "nonneg" number >= 0, "num", "int+"
@@ -47,7 +47,7 @@ _LIMITS: dict[str, dict[str, str]] = {
                "temperature_c": "°C", "temp_slope_c_per_min": "°C/min"},
     "attitude": {"g_norm_g": "g", "b_norm_gauss": "gauss", "dip_deg": "°", "field_change_rel": ""},
     "tracks": {"dropped_samples": "", "rotation_deg": "°", "b_change_rel": "", "dip_change_deg": "°",
-               "g_norm_g": "g"},
+               "g_norm_g": "g", "new_pose_deg": "°"},
     "fit": {"drift_after_dpm": "°/min", "scale_sigma": "", "cross_sigma": ""},
 }
 _TOP = {"schema", "name", "title", "sensor"}

@@ -21,7 +21,8 @@ from .definition import HAND_KINDS
 class SimulatedHand:
     """Wraps a :class:`~benchtool.sources.simulated.PtySimulator` (or a bare
     :class:`~benchtool.sources.simulated.SimulatedADIS16405`). ``plan``: the kinds of the successive
-    track attempts ("normal", "saturating", "small", "none"); after the plan, "normal"."""
+    track attempts ("normal", "saturating", "small", "none", "back": undoes the previous track's
+    motion, ending where it started); after the plan, "normal"."""
 
     def __init__(self, sim, plan=(), *, sync: bool = False) -> None:
         self.sim = sim
@@ -110,8 +111,9 @@ class SimulatedHand:
             rec = {"kind": kind, "start": sen.sample_at(t0), "motion_start": sen.sample_at(t0 + rest_s),
                    "motion_end": sen.sample_at(t1 - rest_s), "end": sen.sample_at(t1), "truth": None}
         else:
+            prev = self.sensor.tracks[-1] if kind == "back" and self.sensor.tracks else None
             tr = sim.start_track(motion_s=motion_s, rest_s=rest_s, saturating=(kind == "saturating"),
-                                 returns_to_start=(kind == "small"))
+                                 returns_to_start=(kind == "small"), reverse_of=prev)
             rec = {"kind": kind, "start": tr.start, "motion_start": tr.motion_start, "motion_end": tr.motion_end,
                    "end": tr.end, "truth": tr}
         self.history.append(rec)

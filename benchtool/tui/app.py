@@ -434,6 +434,8 @@ class TrackPanel(Panel):
                              f"peak {r['peak_dps']:.0f} °/s{go}")
             else:
                 lines.append(f"{mark} track {r['track']} #{r['attempt']}: {r['reason']}")
+        if st.track_reports and st.track_reports[-1].get("note"):  # the last track repeats a pose
+            lines.append(f"  {st.track_reports[-1]['note']}")
         self._set("#t-reports", "\n".join(lines))
         self._set("#t-advice", advice_text(st.advice))
 

@@ -28,6 +28,7 @@ class TracksStep(Step):
         self.want_extra = False
         self.total_attempts = 0
         self._mag_pending = None
+        self.poses: list = []  # the accepted tracks' end rests: [(where, mean specific force g)]
 
     @property
     def count(self) -> int:
@@ -300,7 +301,8 @@ class TracksStep(Step):
         else:
             b = e.batch(st["start"], end_idx)
             chk = an.check_track(b, st["start"], st, track, procedure=self.p, gyro_range_dps=e.gyro_range_dps,
-                                 initial=e.initial_attitude, dropped=e.dropped_between(w["start"], end_idx))
+                                 initial=e.initial_attitude, dropped=e.dropped_between(w["start"], end_idx),
+                                 poses=self.earlier_poses())
         for m in chk.measurements:
             self.ms.add(m)
         self.progress = 1.0
@@ -333,6 +335,13 @@ class TracksStep(Step):
         self.finish_fail(f"Track {self.k}: magnetic disturbance ({magnetic}). Gravity-only costs {cost}.",
                          sample=end_idx, **fields)
         self.phase = "MAGNETIC DISTURBANCE"
+
+    def earlier_poses(self) -> list:
+        """The session's rests so far as [(where, mean specific force g)], newest first: the accepted
+        tracks' ends, then the static capture's (the attitude step's and track 1's start: one pose)."""
+        sf = getattr(self.e, "static_field", None)
+        static = [("the static capture was", np.asarray(sf[1], float))] if sf is not None else []
+        return list(reversed(self.poses)) + static
 
     def _magnetic(self, track: dict, chk) -> tuple[str | None, str]:
         """A magnetic disturbance at the track's rests, and what keeping it gravity-only costs.
@@ -376,8 +385,11 @@ class TracksStep(Step):
         e = self.e
         self.reports.append({"name": track["step"], "track": self.k, "attempt": self.attempt, "accepted": True,
                              "reason": "", "rotation_deg": chk.rotation_deg, "peak_dps": chk.peak_dps,
-                             "hand": self.win.get("hand"), "gravity_only": bool(fields.get("gravity_only"))})
+                             "hand": self.win.get("hand"), "gravity_only": bool(fields.get("gravity_only")),
+                             "note": chk.pose_note})
         e.accepted_tracks.append(track)
+        if chk.end_accel_g is not None:
+            self.poses.append((f"track {self.k} ended", chk.end_accel_g))
         self._advise()
         n = self.n_accepted()
         adv = f" {self.advice['text'][0].upper()}{self.advice['text'][1:]}." if self.advice else ""

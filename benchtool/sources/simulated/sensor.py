@@ -188,7 +188,8 @@ class SimulatedADIS16405:
     def start_track(self, *, motion_s: float = 10.0, rest_s: float = 2.5, rest_after_s: float | None = None,
                     saturating: bool = False, returns_to_start: bool = False, peak_dps: float = 250.0,
                     saturate_peak_dps: float | None = None, name: str | None = None,
-                    seed: int | None = None, pauses: int = 0, pause_s: float = 1.5) -> TrackTruth:
+                    seed: int | None = None, pauses: int = 0, pause_s: float = 1.5,
+                    reverse_of: TrackTruth | None = None) -> TrackTruth:
         """Queue one hand-moved track: still rest, smooth large rotation, still rest.
 
         Normal tracks rotate 90-270 deg net with components about all axes and per-axis peak rate
@@ -198,13 +199,22 @@ class SimulatedADIS16405:
         the sensor's seed and the track's index), so it does not depend on when it is queued.
         ``pauses``: the hand stops that many times inside the motion, ``pause_s`` each (still:
         zero rate), splitting it into ``pauses + 1`` equal motions, each planned like a track.
+        ``reverse_of``: an earlier track whose motion the hand undoes (its rates time-reversed and
+        negated, ``motion_s`` its motion's): from that track's end attitude this one ends exactly
+        where that one started (a large rotation back to a pose the session already has).
         """
         idx = len(self.tracks) + 1
         rest_after_s = rest_s if rest_after_s is None else rest_after_s
         sat_peak = self.range_dps * 1.4 if saturate_peak_dps is None else float(saturate_peak_dps)
         rng = _rng(self.seed if seed is None else seed, 6, idx if seed is None else 0)
         pauses = max(0, int(pauses))
-        if pauses:
+        if reverse_of is not None:
+            r = reverse_of.bumps
+            span = reverse_of.t_motion_end_s - reverse_of.t_motion_start_s
+            if abs(span - motion_s) > 1e-9:
+                raise ValueError(f"undoing a {span:g} s motion takes {span:g} s, not {motion_s:g} s")
+            bumps = _Bumps(r.axes, -r.theta, span - r.start - r.dur, r.dur)
+        elif pauses:
             piece = (motion_s - pauses * pause_s) / (pauses + 1)
             if piece <= 0.5:
                 raise ValueError(f"a {motion_s:g} s motion cannot hold {pauses} pause(s) of {pause_s:g} s")
