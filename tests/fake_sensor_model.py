@@ -37,5 +37,6 @@ SENSOR = SensorModel(
     gyro_axis_to_axis_deg=0.03, gyro_axis_to_frame_deg=0.3, accel_axis_to_axis_deg=0.1,
     accel_axis_to_frame_deg=0.4,
     prior_scale_sigma=0.015, prior_cross_sigma_axis_to_axis=0.0006,
+    accel_sys_sigma_g=0.0025, accel_misalign_sigma_g=0.002,  # the simulator gives it ADIS16405-sized accel errors
     iio_names=("adis16xxx",),
 )

@@ -400,6 +400,11 @@ def test_imported_imu_gets_its_own_figures_never_the_adis16405s(tmp_path, capsys
     assert np.allclose(prof["gyro"]["bias_sigma_dps"], np.hypot(stat, bi), rtol=2e-3, atol=2e-5)
     notes = " | ".join(f["notes"])
     assert f"in-run bias instability {bi:.4g} °/s (measured)" in notes
+    # the accelerometer's systematic allowance of the references (5 poses: bias-only) is the wide
+    # one, said so (the ADIS16405's is 2.5 mg), and no note names the ADIS16405
+    assert "accelerometer systematic allowance 20.0 mg per axis at each rest (wide: imported IMU, no datasheet)" in notes
+    assert "prior: wide" in notes and "imported IMU, no datasheet" in notes
+    assert "ADIS16405" not in notes and "2.5 mg" not in notes, notes
 
     # no figure of the ADIS16405's datasheet anywhere in what the user reads about this unit
     sheet = [(adis.BIAS_STABILITY_DPS, "°/s"), (adis.ARW_DEG_PER_SQRT_HR, "°/√hr"), (adis.OUTPUT_NOISE_DPS_RMS, "°/s"),
@@ -448,6 +453,24 @@ def test_adis16405_capture_keeps_its_datasheet_figure_and_says_so(tmp_path, caps
     f = tomllib.loads((tmp_path / "p" / "AD-1" / "current.toml").read_text())["fit"]
     assert f["bias_instability_dps"] == 0.007 and f["bias_instability_source"] == "ADIS16405 datasheet"
     assert "in-run bias instability 0.007 °/s (ADIS16405 datasheet)" in o
+    assert not any("wide" in n or "imported" in n for n in f["notes"]), f["notes"]
+
+
+def test_device_facts_of_the_fit_come_from_the_sensor_model():
+    """The accelerometer allowance and the g-sensitivity prior: the ADIS16405's own figures (the
+    numbers its sessions always had), another model's its own, an imported IMU (no model) the wide
+    ones, named as such."""
+    from benchtool import sensors
+    from benchtool.fit import common, threed
+    from fake_sensor_model import SENSOR as FAKE
+
+    adis = sensors.default()
+    assert common.accel_allowance(adis) == (0.0025, 0.002, "ADIS16405 datasheet-sized")
+    assert threed.prior_g_sigma_for(adis)[0] == threed.PRIOR_G_SIGMA == 0.5
+    assert common.accel_allowance(None) == (0.02, 0.02, "wide: imported IMU, no datasheet")
+    assert threed.prior_g_sigma_for(None) == (1.0, "wide: imported IMU, no datasheet")
+    assert threed.prior_g_sigma_for(FAKE)[0] == 10 * FAKE.g_sensitivity_dps_per_g != 0.5
+    assert "ADIS16405" not in threed.prior_note(0.1, 0.1, None)
 
 
 @pytest.mark.parametrize("comp", ["", "gzip"])

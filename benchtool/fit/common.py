@@ -68,13 +68,33 @@ PARAM_NAMES = ("bias_x", "bias_y", "bias_z", "scale_x", "scale_y", "scale_z",
 CROSS_IDX = ((0, 1), (0, 2), (1, 0), (1, 2), (2, 0), (2, 1))
 AXES = "xyz"
 # Allowance (g, per axis, at each rest) for what the session cannot calibrate in the accelerometer
-# after its bias: scale (+-0.5 %) and misalignment (+-0.2 deg) errors of datasheet size tilt the
-# gravity direction by ~0.1-0.2 deg depending on the orientation. Sized by Monte Carlo on the
-# simulated ADIS16405 (tests/test_fit.py); 0 for an accelerometer calibrated beforehand.
-ACCEL_SYS_SIGMA_G = 0.0025
-# the part of ACCEL_SYS_SIGMA_G that the accelerometer's misalignment (+-0.2 deg) makes: what remains
-# after a bias-and-scale calibration (too few poses for the misalignment)
-ACCEL_MISALIGN_SIGMA_G = 0.002
+# after its bias: a device fact, its SensorModel's accel_sys_sigma_g (the ADIS16405's: scale
+# (+-0.5 %) and misalignment (+-0.2 deg) errors of datasheet size tilt the gravity direction by
+# ~0.1-0.2 deg depending on the orientation, 0.0025 g, sized by Monte Carlo on the simulated unit,
+# tests/test_fit.py); 0 for an accelerometer calibrated beforehand.
+ACCEL_SYS_SIGMA_G = sensors.default().accel_sys_sigma_g
+# the part of it that the accelerometer's misalignment (+-0.2 deg) makes: what remains after a
+# bias-and-scale calibration (too few poses for the misalignment)
+ACCEL_MISALIGN_SIGMA_G = sensors.default().accel_misalign_sigma_g
+# An imported IMU (no datasheet here) or a model that gives none: wide. A consumer MEMS
+# accelerometer's +-1-3 % scale and +-1 deg (2 % cross-axis) misalignment tilt the gravity direction
+# at a rest by up to ~1 deg, 0.02 g; its calibration from many poses then measures its own (the
+# |g| scatter), as for any unit.
+ACCEL_SYS_SIGMA_WIDE_G = 0.02
+ACCEL_MISALIGN_SIGMA_WIDE_G = 0.02
+WIDE_SOURCE = "wide: imported IMU, no datasheet"
+
+
+def accel_allowance(sensor) -> tuple[float, float, str]:
+    """(allowance g, misalignment's share g, where they come from) for a batch's sensor model:
+    the model's own figures, or the wide ones for an imported recording (``sensor`` None) or a
+    model that describes none. Never the ADIS16405's for another IMU."""
+    sys_g = getattr(sensor, "accel_sys_sigma_g", None) if sensor is not None else None
+    mis_g = getattr(sensor, "accel_misalign_sigma_g", None) if sensor is not None else None
+    if sys_g is None or mis_g is None:
+        return ACCEL_SYS_SIGMA_WIDE_G, ACCEL_MISALIGN_SIGMA_WIDE_G, (
+            WIDE_SOURCE if sensor is None else f"wide: the {sensor.name}'s description gives none")
+    return float(sys_g), float(mis_g), f"{sensor.name} datasheet-sized"
 MIN_FIELD_GAUSS = 0.05  # below this the magnetometer is taken as absent (the Earth's field is 0.25-0.65 gauss)
 # distinct rest orientations needed to calibrate the accelerometer's scale (6 parameters with the
 # bias) and its symmetric misalignment too (9); fewer: the bias only (a paper-style session has 4)

@@ -30,7 +30,7 @@ from ..batch import SampleBatch
 from ..segment import Segments
 from .. import sensors
 from . import reference as refcal
-from .common import (ACCEL_MISALIGN_SIGMA_G, ACCEL_SCALE_MIN_POSES, ACCEL_SYS_SIGMA_G, MIN_FIELD_GAUSS, FitData,
+from .common import (ACCEL_SCALE_MIN_POSES, MIN_FIELD_GAUSS, FitData, accel_allowance,
                      NoiseStats, RestData, StaticData, TrackData, _std, measured_bias_instability_dps, noise_density,
                      rotations)
 
@@ -51,6 +51,7 @@ class SessionArrays:
     seq: np.ndarray
     t_us: np.ndarray
     fs: float  # sample rate (Hz)
+    sensor: object = sensors.default()  # the batch's SensorModel (None: an imported recording's other IMU)
 
 
 def session_arrays(batch: SampleBatch, segments: Segments) -> SessionArrays:
@@ -59,7 +60,7 @@ def session_arrays(batch: SampleBatch, segments: Segments) -> SessionArrays:
     fs = seg.sample_rate_hz if np.isfinite(seg.sample_rate_hz) else 1e6 / float(np.median(np.diff(batch.t_us)))
     off, src, seg = seg.for_fit(batch)
     return SessionArrays(seg, off, src.t_s, src.gyro_dps, src.accel_g, src.mag_gauss, src.temp_c, src.seq, src.t_us,
-                         fs)
+                         fs, getattr(batch, "sensor", None))
 
 
 def static_statistics(x: SessionArrays) -> tuple[NoiseStats, StaticData]:
@@ -94,8 +95,8 @@ def bias_instability(batch: SampleBatch, static_gyro_dps: np.ndarray, fs: float,
             bi, why = measured_bias_instability_dps(static_gyro_dps, fs)
             bias_instability_dps = bi
             bi_source = f"measured: {why}"
-            notes.append(f"in-run bias instability of this IMU: {why} (the ADIS16405's datasheet "
-                         f"figure does not apply; give your IMU's with --bias-instability)")
+            notes.append(f"in-run bias instability of this IMU: {why} (imported IMU, no datasheet figure here: "
+                         f"give your IMU's with --bias-instability)")
         else:
             sensor = getattr(batch, "sensor", None) or sensors.default()
             bias_instability_dps = sensor.bias_stability_dps
@@ -161,14 +162,21 @@ def calibrate_references(x: SessionArrays, means: RestMeans, *, calibrate_mag: b
                          accel_sys_sigma_g: float | None = None,
                          mag_dip_tol_deg: float = 0.5) -> ReferenceCalibration:
     """The magnetometer (hard and soft iron, :func:`_calibrate_mag`), then the accelerometer
-    (:func:`_calibrate_accel`), each applied to the rests' means."""
+    (:func:`_calibrate_accel`), each applied to the rests' means. The accelerometer's systematic
+    allowance (``accel_sys_sigma_g`` None) is the batch's sensor model's
+    (:func:`benchtool.fit.common.accel_allowance`; the wide one for an imported IMU, said in the
+    notes) until a calibration from many poses measures its own."""
+    sys_g, _, source = accel_allowance(x.sensor)
     rc = ReferenceCalibration(means.accel_g, means.mag_gauss,
-                              ACCEL_SYS_SIGMA_G if accel_sys_sigma_g is None else float(accel_sys_sigma_g), 0)
+                              sys_g if accel_sys_sigma_g is None else float(accel_sys_sigma_g), 0)
     if not means.have_mag:
         rc.notes.append(f"no magnetic field measured (|B| < {MIN_FIELD_GAUSS} gauss): every track gravity only")
     if calibrate_mag and means.have_mag:
         _calibrate_mag(rc, x, means)
-    _calibrate_accel(rc, means, calibrate_accel, accel_model, accel_sys_sigma_g, mag_dip_tol_deg)
+    _calibrate_accel(rc, means, calibrate_accel, accel_model, accel_sys_sigma_g, mag_dip_tol_deg, x.sensor)
+    if accel_sys_sigma_g is None and source.startswith("wide") and (rc.accel_cal is None or rc.accel_cal.level != "full"):
+        rc.notes.append(f"accelerometer systematic allowance {rc.accel_sys_sigma_g * 1e3:.1f} mg per axis at each rest "
+                        f"({source})")
     rc.report["n_poses"] = rc.n_poses
     return rc
 
@@ -201,7 +209,7 @@ def _calibrate_mag(rc: ReferenceCalibration, x: SessionArrays, means: RestMeans)
 
 
 def _calibrate_accel(rc: ReferenceCalibration, means: RestMeans, calibrate_accel: bool, accel_model: str,
-                     accel_sys_sigma_g: float | None, mag_dip_tol_deg: float) -> None:
+                     accel_sys_sigma_g: float | None, mag_dip_tol_deg: float, sensor=None) -> None:
     """With enough distinct poses (``accel_model`` "auto") bias, scale and misalignment, else (or when
     that fails) the bias alone; each applied to the rests' accelerometer means."""
     have_mag, sa, sm = means.have_mag, means.accel_sigma_g, means.mag_sigma_gauss
@@ -220,11 +228,11 @@ def _calibrate_accel(rc: ReferenceCalibration, means: RestMeans, calibrate_accel
             if have_mag:
                 rc.mag_gauss = ac.apply_mag(mm)
             if accel_sys_sigma_g is None:
-                # bias and scale only: the misalignment (the larger part of ACCEL_SYS_SIGMA_G)
+                # bias and scale only: the misalignment (the larger part of the allowance)
                 # is still in the references, whatever the |g| scatter says (6 poses for 6
                 # parameters leave it no room to show)
                 rc.accel_sys_sigma_g = ac.sys_sigma_g if ac.level == "full" else max(ac.sys_sigma_g,
-                                                                                     ACCEL_MISALIGN_SIGMA_G)
+                                                                                     accel_allowance(sensor)[1])
             what = "bias, scale and misalignment" if ac.level == "full" else "bias and scale (too few poses for the misalignment)"
             rc.notes.append(f"accelerometer {what} from {n_poses} poses ({ac.n_rests} rests): bias "
                             f"{np.round(ac.bias_g * 1e3, 1).tolist()} mg, scale {np.round(ac.scale * 1e6).astype(int).tolist()} ppm; "

@@ -348,7 +348,19 @@ PRIOR_CROSS_SIGMA_AXIS_TO_AXIS = sensors.default().prior_cross_sigma_axis_to_axi
 # wide enough to leave every determined parameter to the data, and to keep an undetermined one finite
 PRIOR_WIDE_SCALE_SIGMA = 0.1
 PRIOR_WIDE_CROSS_SIGMA = 0.1
-PRIOR_G_SIGMA = 0.5  # °/s/g, on the g-sensitivity when it is fitted (10x the ADIS16405's 0.05)
+# on the g-sensitivity when it is fitted: ten times the model's datasheet figure (the ADIS16405's
+# 0.05 °/s/g: 0.5), for an imported IMU (no datasheet here) a wider 1 °/s/g (consumer MEMS gyros
+# give 0.01-0.1): either leaves a determined G to the data
+PRIOR_G_SIGMA = sensors.default().prior_g_sigma_dps_per_g  # °/s/g
+PRIOR_WIDE_G_SIGMA = 1.0  # °/s/g
+
+
+def prior_g_sigma_for(sensor) -> tuple[float, str]:
+    """(σ °/s/g, where it comes from) of the g-sensitivity prior for a batch's sensor model (None:
+    an imported recording's other IMU: the wide one)."""
+    if sensor is None:
+        return PRIOR_WIDE_G_SIGMA, "wide: imported IMU, no datasheet"
+    return float(sensor.prior_g_sigma_dps_per_g), f"10x the {sensor.name}'s datasheet figure"
 FULL_PARAM_NAMES = PARAM_NAMES + tuple(f"g_sens_{a}{b}" for a in "xyz" for b in "xyz")
 
 
@@ -386,7 +398,8 @@ def prior_note(prior_scale_sigma: float | None, prior_cross_sigma: float | None,
                         f"the accelerometer frame, both triads' axis-to-frame alignment",
            "datasheet": f"the {s.name} gyro's axis-to-axis misalignment only (narrower than the gyro-to-accelerometer "
                         f"alignment the fit estimates)",
-           "wide": "for an IMU other than the ADIS16405: wide enough to leave every determined parameter to the data",
+           "wide": ("imported IMU, no datasheet: " if sensor is None else "")
+                   + "wide enough to leave every determined parameter to the data",
            "none": "no prior", "custom": "set by the caller"}[name]
     if name == "none":
         return "prior: none (every parameter from the data alone)"
@@ -585,7 +598,7 @@ def fit(data: FitData, *, min_tracks: int = 3, max_iter: int = 20, wander_dps: f
         bias_instability_dps: float | None = None, scale_covariance: str = "auto",
         prior_scale_sigma: float | None = PRIOR_SCALE_SIGMA,
         prior_cross_sigma: float | None = PRIOR_CROSS_SIGMA, g_sensitivity: bool = False,
-        prior_g_sigma: float | None = PRIOR_G_SIGMA) -> FitResult:
+        prior_g_sigma: float | None | str = "auto") -> FitResult:
     """Fit bias, scale and cross-coupling to the used tracks and the rests (Gauss-Newton, analytic
     Jacobian). ``wander_dps``: in-session bias wander allowance (default half the in-run bias
     instability); ``bias_instability_dps``: added to the bias's sigma (default ``data``'s: the
@@ -615,8 +628,9 @@ def fit(data: FitData, *, min_tracks: int = 3, max_iter: int = 20, wander_dps: f
     reaching 4 g, the paper's condition); otherwise a note says why it was not fitted. The result's
     ``extra["g_sensitivity"]`` holds ``G_dps_per_g`` and ``sigma_dps_per_g`` (3x3) and the
     excitation figures; ``extra["covariance_full"]`` the 21x21 covariance (``covariance`` stays the
-    12x12 block of bias, scale and cross). ``prior_g_sigma``: a wide zero-mean prior on G (default
-    0.5 °/s/g, ten times the ADIS16405's datasheet figure)."""
+    12x12 block of bias, scale and cross). ``prior_g_sigma``: a wide zero-mean prior on G ("auto":
+    :func:`prior_g_sigma_for` the data's sensor, ten times its datasheet figure, 0.5 °/s/g on the
+    ADIS16405; 1 °/s/g for an imported IMU, said in the notes)."""
     t0 = time.perf_counter()
     inst = data.bias_instability_dps if bias_instability_dps is None else float(bias_instability_dps)
     wander = 0.5 * data.bias_instability_dps if wander_dps is None else float(wander_dps)
@@ -628,6 +642,12 @@ def fit(data: FitData, *, min_tracks: int = 3, max_iter: int = 20, wander_dps: f
         if not exc["excited"]:
             notes.append(f"g-sensitivity not fitted: {exc['reason']}")
     use_g = bool(g_sensitivity and exc["excited"])
+    if isinstance(prior_g_sigma, str):
+        if prior_g_sigma != "auto":
+            raise ValueError(f"prior_g_sigma must be a number, None or 'auto', not {prior_g_sigma!r}")
+        prior_g_sigma, g_source = prior_g_sigma_for(getattr(data, "sensor", None))
+        if use_g and g_source.startswith("wide"):
+            notes.append(f"g-sensitivity prior ±{prior_g_sigma:g} °/s/g 1σ ({g_source})")
     prob = _Problem(data, wander, g_sensitivity=use_g)
     npar = prob.n_par
     _set_priors(prob, use_g, prior_scale_sigma, prior_cross_sigma, prior_g_sigma)

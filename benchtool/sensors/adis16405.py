@@ -133,6 +133,10 @@ SENSOR = SensorModel(
     gyro_axis_to_axis_deg=GYRO_AXIS_TO_AXIS_DEG, gyro_axis_to_frame_deg=GYRO_AXIS_TO_FRAME_DEG,
     accel_axis_to_axis_deg=ACCEL_AXIS_TO_AXIS_DEG, accel_axis_to_frame_deg=ACCEL_AXIS_TO_FRAME_DEG,
     prior_scale_sigma=0.02, prior_cross_sigma_axis_to_axis=0.001,  # 0.05° = 0.00087 rad, rounded up
+    # the accelerometer's scale (±0.5 %) and misalignment (±0.2°) tilt the gravity direction by
+    # ~0.1-0.2° depending on the orientation: sized by Monte Carlo on the simulated ADIS16405
+    # (tests/test_fit.py); the misalignment's share, what a bias-and-scale calibration leaves
+    accel_sys_sigma_g=0.0025, accel_misalign_sigma_g=0.002,
     iio_names=("adis16405",), spi_sclk_hz=1_000_000,
 )
 

@@ -174,6 +174,12 @@ class SensorModel:
     # :attr:`prior_cross_sigma_alignment`
     prior_scale_sigma: float = 0.02
     prior_cross_sigma_axis_to_axis: float = 0.001
+    # the fit's allowance (g, per axis, at each rest) for what a session cannot calibrate in this
+    # part's accelerometer after its bias (scale and misalignment of datasheet size tilt the gravity
+    # direction), and the misalignment's share of it (what remains after a bias-and-scale
+    # calibration); None: not described (the fit takes its wide figures, as for an imported IMU)
+    accel_sys_sigma_g: float | None = None
+    accel_misalign_sigma_g: float | None = None
     # other product ids that identify this model with a warning: {id: why}
     product_id_aliases: dict = field(default_factory=dict)
     iio_names: tuple = ()  # the Linux IIO device names of this part
@@ -218,6 +224,12 @@ class SensorModel:
         bounded by :attr:`gyro_to_accel_alignment_deg`, as the sigma of a uniform spread over the bound
         (bound / √3): a unit anywhere inside the specification is at most √3 prior sigmas out."""
         return math.radians(self.gyro_to_accel_alignment_deg) / math.sqrt(3.0)
+
+    @property
+    def prior_g_sigma_dps_per_g(self) -> float:
+        """The wide zero-mean prior (1σ, °/s/g) on the gyro's g-sensitivity when the fit estimates
+        it: ten times the datasheet's figure."""
+        return 10.0 * self.g_sensitivity_dps_per_g
 
     @property
     def default_range_dps(self) -> int:
