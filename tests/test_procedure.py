@@ -635,3 +635,51 @@ def test_track_ending_in_an_earlier_pose_is_marginal_and_says_turn_to_a_new_atti
                          gyro_range_dps=300.0, initial=eng.initial_attitude, dropped=0,
                          poses=tr.earlier_poses()[1:])
     assert not chk.accepted and chk.reason.startswith("no new pose: new pose"), chk.reason
+
+
+def _edges_session(tmp_path, chunk_s):
+    """A short --auto session on the deterministic feed, track 1's first attempt too fast."""
+    tmp_path.mkdir()
+    loose = {"limits": {"cross_sigma": {"high": 1.0}, "scale_sigma": {"high": 1.0}, "drift_after_dpm": {"high": 100.0}}}
+    proc = load_procedure(short_procedure(tmp_path / "p.toml", tracks={"count": 3}, fit=loose))
+    sen = SimulatedADIS16405(1)
+    cw = CaptureWriter(tmp_path / "cap")
+    eng = Engine(proc, cw, profiles_dir=tmp_path / "profiles", hand=SimulatedHand(sen, ["saturating"]), auto=True,
+                 emit_interval_s=0.0)
+    SimFeed(sen, cw, chunk_s=chunk_s).run(eng, max_s=400)
+    cw.close()
+    assert eng.outcome == "pass", eng.end_reason
+    return eng, sen, events_of(tmp_path / "cap")
+
+
+def test_event_samples_are_sample_time_whatever_the_batch_size(tmp_path):
+    """The saturation rejection is recorded at the sample where the rate crossed the limit, the fit
+    and the save at the sample where the last track ended (in --auto): the simulator's truth within
+    a sample or two, the same with 0.25 s and 0.37 s batches (they were the batches' ends: up to a
+    batch late)."""
+    runs = {c: _edges_session(tmp_path / f"c{c}", c) for c in (0.25, 0.37)}
+    got = {}
+    for c, (eng, sen, ev) in runs.items():
+        rej = next(e for e in ev if e["event"] == "step_end" and e["step"] == "track1" and e["outcome"] == "redo")
+        sat = sen.tracks[0]
+        assert sat.saturating
+        # truth: the first sample whose noise-free rate output (the hand's body rate through the
+        # simulated gyro's scale, cross-coupling and bias) is beyond the limit (95 % of ±300 °/s)
+        k = np.arange(sat.motion_start, sat.motion_end)
+        w = np.degrees(sat.bumps.rate(k / sen.sample_rate_hz - sat.t_motion_start_s))
+        out = np.abs(w @ sen.errors.gyro_matrix.T + sen.errors.gyro_bias_dps).max(axis=1)
+        k_true = eng.sensor_to_index(int(k[np.argmax(out > 0.95 * 300.0)]))
+        assert rej["sample"] == rej["over_sample"] and abs(rej["sample"] - k_true) <= 2, (rej["sample"], k_true)
+        assert rej["rejected_after_s"] > 0.0  # decided at the end of the batch that carried it, later
+        last = sen.tracks[-1]
+        end_true = eng.sensor_to_index(last.end)
+        fit = [e for e in ev if e.get("step") == "fit" and e["event"] in ("step_start", "step_end")]
+        save = [e for e in ev if e.get("step") == "save" and e["event"] in ("step_start", "step_end")]
+        t_last = [e for e in ev if e["event"] == "step_end" and e.get("kind") == "track"][-1]
+        assert abs(t_last["sample"] - end_true) <= 2
+        assert {e["sample"] for e in fit[-2:] + save} == {t_last["sample"]}, (fit, save, t_last["sample"])
+        got[c] = (rej["sample"] - k_true, [e["sample"] - end_true for e in fit + save])
+    # the in-process feed has no hold (the hand starts each attempt at the batch being processed), so
+    # the sessions' absolute samples differ; what the events record against the truth does not (the
+    # crossing within the noise's sample or two; the fit's and the save's exactly)
+    assert abs(got[0.25][0] - got[0.37][0]) <= 2 and got[0.25][1] == got[0.37][1] == [0, 0, 0, 0], got

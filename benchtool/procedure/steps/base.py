@@ -41,6 +41,13 @@ class Step:
     def title(self) -> str:
         return STEP_TITLES[self.key]
 
+    def edge_sample(self) -> int:
+        """Where a step that takes no samples of its own (the fit, the save) starts and ends: in
+        --auto the sample where the previous step ended (:attr:`Engine.edge`, sample time), not the
+        end of the batch being processed; with an operator, the sample of their command."""
+        e = self.e
+        return int(e.edge) if e.auto and e.edge is not None and e.edge <= e.n else int(e.n)
+
     def keys(self, text: str) -> str:
         """An operator's key hint, left out in --auto (nobody to press it)."""
         return "" if self.e.auto else text

@@ -33,6 +33,7 @@ class FitStep(Step):
         self.result = None
         self.details_table: dict | None = None
         self._job = 0
+        self._edge: int | None = None
 
     def begin(self) -> None:
         e = self.e
@@ -44,7 +45,8 @@ class FitStep(Step):
         self.phase = "FITTING"
         self.instruction = "The sensor may rest; the fit runs in a worker."
         self.message = f"Fitting {len(e.accepted_tracks)} tracks ({self.p.fit.method})…"
-        self.open_event("fit", e.n, attempt=self.attempt)
+        self._edge = self.edge_sample()
+        self.open_event("fit", self._edge, attempt=self.attempt)
         steps = [s for s in (e.warmup_step, e.static_step, e.attitude_step) if s] + list(e.accepted_tracks)
         last = max(int(s["end"]) for s in steps) if steps else e.n
         batch, drops = e.batch_held(0, last)  # without the head of a long static step (released)
@@ -89,7 +91,7 @@ class FitStep(Step):
             if short != err:
                 e.event("warning", message=f"fit: {err}", step="fit")
             self.instruction = "The accepted tracks are kept: an extra track adds to them."
-            self.finish_fail(short)
+            self.finish_fail(short, sample=self._end_sample())
             return
         self.result = res
         e.analysis = res
@@ -115,13 +117,18 @@ class FitStep(Step):
             msg = f"{bad.label}: {bad.value_text()}{lim}"
             if pa:
                 msg += f"; {pa}" + (self.keys(" (e: extra track)") if extra else "")
-            self.finish_fail(msg + ".")
+            self.finish_fail(msg + ".", sample=self._end_sample())
         else:
             msg = (f"Fit {fr.method}: residual {fr.residual_before_deg:.2f}° → {fr.residual_after_deg:.3f}° "
                    f"({fr.tracks_used} tracks).")
             if pa:
                 msg += f" {pa[:1].upper()}{pa[1:]}" + (self.keys(" (e: extra track)") if extra else "") + "."
-            self.finish_ok(msg + self.keys(" Enter: save."))
+            self.finish_ok(msg + self.keys(" Enter: save."), sample=self._end_sample())
+
+    def _end_sample(self) -> int | None:
+        """(--auto) The fit's end in the record: its start (it takes no samples; the worker's wall
+        time is not sample time). With an operator: None, the sample of the result's arrival."""
+        return self._edge if self.e.auto and self._edge is not None else None
 
     def commands(self) -> list:
         c = []

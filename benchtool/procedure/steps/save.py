@@ -21,6 +21,7 @@ class SaveStep(Step):
         self.diff: list = []
         self.previous: str | None = None
         self.saved_path: str | None = None
+        self._edge: int | None = None
 
     def details(self) -> dict | None:
         if self.status == PENDING:
@@ -37,7 +38,8 @@ class SaveStep(Step):
         self.status = RUNNING
         self.phase = ""
         self.message = "Closing the capture…"
-        self.open_event("save", e.n)
+        self._edge = self.edge_sample()
+        self.open_event("save", self._edge)
         e.stop_source()
         if e.analysis is None:  # a procedure without a fit (e.g. a noise run): no profile
             hint = self.p.extra.get("noise", {}).get("analysis") if isinstance(self.p.extra.get("noise"), dict) else None
@@ -46,7 +48,7 @@ class SaveStep(Step):
             self.outcome = PASS
             self.status = DONE
             self.message = f"Capture {where} complete" + (f": analyse it with `{hint} {where}`." if hint else ".")
-            self.close_open_event("pass")
+            self.close_open_event("pass", sample=self._edge if e.auto else None)
             e.finish("pass")
             return
         sha = ""
@@ -137,5 +139,5 @@ class SaveStep(Step):
         self.outcome = PASS
         self.status = DONE
         self.message = f"Saved {path}."
-        self.close_open_event("pass", profile=str(path))
+        self.close_open_event("pass", sample=self._edge if e.auto else None, profile=str(path))
         e.finish("pass")

@@ -281,7 +281,9 @@ class TracksStep(Step):
             fields["hand"] = w["hand"]
         self.progress = None
         self.countdown_s = None
-        self._reject(an.saturation_reason(peak, rng, sat.describe("°/s")), e.n, float("nan"), peak, fields)
+        # the record's sample: where the rate crossed the limit (sample time), not the end of the
+        # batch that carried it (``rejected_after_s`` says how much later the rejection came)
+        self._reject(an.saturation_reason(peak, rng, sat.describe("°/s")), i_over, float("nan"), peak, fields)
 
     def _phase(self, phase: str, what: str) -> None:
         if phase != self.phase or not self.instruction.endswith(what):
