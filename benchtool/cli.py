@@ -51,6 +51,10 @@ def _add_fit_options(p: argparse.ArgumentParser) -> None:
                    help="the gyro's in-run bias instability in °/s, added to the bias sigma (default: the ADIS16405 "
                         "datasheet's 0.007 for its captures; an imported IMU's own, measured from its static capture; "
                         "give your IMU's datasheet figure here). Recorded in the profile")
+    p.add_argument("--accel-allowance", type=float, default=None, metavar="G",
+                   help="the accelerometer's systematic error at a rest after its bias, g per axis, in the references' "
+                        "sigma (default: the sensor model's, 0.0025 for the ADIS16405; wide, 0.02, for an imported IMU; "
+                        "its own once the rests' poses calibrate it). Recorded in the profile")
 
 
 def build_parser(command: str | None = None) -> argparse.ArgumentParser:

@@ -76,10 +76,22 @@ def check_bias_instability(v: float | None) -> float | None:
     return v
 
 
+def check_accel_allowance(v: float | None) -> float | None:
+    """``--accel-allowance``: None (the sensor model's figure, the wide one for an imported IMU) or a
+    finite number >= 0 (g)."""
+    if v is None:
+        return None
+    v = float(v)
+    if not (math.isfinite(v) and v >= 0.0):
+        raise BenchtoolError(f"--accel-allowance {v:g}: must be a finite number >= 0 (g; your accelerometer's "
+                             f"systematic error at a rest after its bias)")
+    return v
+
+
 def analyse(batch: SampleBatch, steps: list | None = None, *, method: str = "3d",
             target_temp_c: float | None = segment.TARGET_TEMP_C, min_tracks: int = 3, prior: str = "auto",
             g_sensitivity: bool = False, accel_model: str = "auto",
-            bias_instability_dps: float | None = None) -> Analysis:
+            bias_instability_dps: float | None = None, accel_allowance_g: float | None = None) -> Analysis:
     """Segment ``batch`` (by the session's steps when given, else automatically) and fit it.
 
     ``target_temp_c=None``: no temperature gating (a recording without a heater, e.g. imported).
@@ -87,10 +99,13 @@ def analyse(batch: SampleBatch, steps: list | None = None, *, method: str = "3d"
     the data excite it (3d only). ``accel_model``: see :meth:`FitData.from_batch`.
     ``bias_instability_dps``: the gyro's in-run bias instability (°/s) for the bias sigma and the
     wander allowance; None: the ADIS16405's datasheet figure for its captures, an imported IMU's
-    own, measured from the static capture (:meth:`FitData.from_batch`)."""
+    own, measured from the static capture (:meth:`FitData.from_batch`). ``accel_allowance_g``: the
+    accelerometer's systematic allowance at each rest (g per axis); None: the sensor model's (the
+    wide one for an imported IMU) until a calibration from many poses measures its own."""
     if method not in METHODS:
         raise BenchtoolError(f"unknown fit method {method!r} (choose from {', '.join(METHODS)})")
     bias_instability_dps = check_bias_instability(bias_instability_dps)
+    accel_allowance_g = check_accel_allowance(accel_allowance_g)
     if len(batch) < 100:
         raise BenchtoolError(f"only {len(batch)} samples: too short for a calibration")
     t0 = time.perf_counter()
@@ -100,7 +115,8 @@ def analyse(batch: SampleBatch, steps: list | None = None, *, method: str = "3d"
         seg = segment.auto(batch, target_temp_c)
     seg.require(min_tracks)
     t1 = time.perf_counter()
-    data = FitData.from_batch(batch, seg, accel_model=accel_model, bias_instability_dps=bias_instability_dps)
+    data = FitData.from_batch(batch, seg, accel_model=accel_model, bias_instability_dps=bias_instability_dps,
+                              accel_sys_sigma_g=accel_allowance_g)
     t2 = time.perf_counter()
     kw = {"min_tracks": min_tracks}
     if method == "3d":
@@ -199,6 +215,9 @@ def build_profile(analysis: Analysis, serial: str, capture_sha256: str,
             prof["fit"]["bias_instability_dps"] = float(data.bias_instability_dps)
             if getattr(data, "bias_instability_source", ""):
                 prof["fit"]["bias_instability_source"] = str(data.bias_instability_source)
+        if math.isfinite(getattr(data, "accel_sys_sigma_g", math.nan)) and getattr(data, "accel_allowance_source", ""):
+            prof["fit"]["accel_allowance_g"] = float(data.accel_sys_sigma_g)
+            prof["fit"]["accel_allowance_source"] = str(data.accel_allowance_source)
     if info is not None:
         prof["device"].update({"prod_id": info.prod_id, "firmware": info.firmware,
                                "gyro_range_dps": info.gyro_range_dps, "smpl_prd": info.smpl_prd})
@@ -375,10 +394,11 @@ def usable_steps(steps: list[dict], n_samples: int, warnings: list | None = None
 
 def replay_capture(path, *, serial: str | None = None, method: str = "3d", profiles_dir=None,
                    save: bool = True, prior: str = "auto", g_sensitivity: bool = False,
-                   bias_instability_dps: float | None = None) -> ReplayOutcome:
+                   bias_instability_dps: float | None = None, accel_allowance_g: float | None = None) -> ReplayOutcome:
     from . import profiles
 
     check_bias_instability(bias_instability_dps)  # before the capture is read
+    check_accel_allowance(accel_allowance_g)
     cap = open_capture(path)
     t0 = time.perf_counter()
     trimmed = _decode_for_fit(cap)
@@ -402,7 +422,8 @@ def replay_capture(path, *, serial: str | None = None, method: str = "3d", profi
     serial = profiles.validate_serial(serial)
     try:
         a = analyse(batch, steps, method=method, target_temp_c=_target_temp(cap), prior=prior,
-                    g_sensitivity=g_sensitivity, bias_instability_dps=bias_instability_dps)
+                    g_sensitivity=g_sensitivity, bias_instability_dps=bias_instability_dps,
+                    accel_allowance_g=accel_allowance_g)
     except BenchtoolError as e:
         short = [w for w in cap.warnings if "before its events" in w or "skipped" in w]
         if short:
@@ -438,7 +459,8 @@ def cli_replay(args) -> int:
                          profiles_dir=None if args.no_save else args.profiles, save=not args.no_save,
                          prior=getattr(args, "prior", None) or "auto",
                          g_sensitivity=bool(getattr(args, "g_sensitivity", False)),
-                         bias_instability_dps=getattr(args, "bias_instability", None))
+                         bias_instability_dps=getattr(args, "bias_instability", None),
+                         accel_allowance_g=getattr(args, "accel_allowance", None))
     wall = time.perf_counter() - t0
     if args.json:
         d = {"serial": out.serial, "profile_path": str(out.profile_path) if out.profile_path else None,

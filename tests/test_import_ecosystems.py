@@ -51,22 +51,27 @@ def same_profile(a: dict, b: dict, k_sigma: float = 0.2) -> float:
 
 def native_for(session, imported: dict) -> dict:
     """The native capture's profile replayed with the in-run bias instability the import measured
-    (``replay --bias-instability``): the imported recording is another IMU to benchtool, so its bias
+    (``replay --bias-instability``) and the accelerometer allowance it used (``--accel-allowance``): the
+    imported recording is another IMU to benchtool, so its bias
     sigma carries its own measured figure, not the ADIS16405 datasheet's the native replay would use;
     given the same figure, the two fits are the same problem (apples to apples)."""
     f = imported["fit"]
     assert f["bias_instability_source"].startswith("measured"), f["bias_instability_source"]
     bi = float(f["bias_instability_dps"])
+    # the references' accelerometer allowance likewise: the import's wide one (no datasheet)
+    assert f["accel_allowance_source"] == "wide: imported IMU, no datasheet", f["accel_allowance_source"]
+    ag = float(f["accel_allowance_g"])
     cache = session.setdefault("native_by_bi", {})
-    if bi not in cache:
+    if (bi, ag) not in cache:
         pdir = session["dir"] / f"p_native_bi_{len(cache)}"
         assert cli.main(["replay", str(session["dir"] / "native"), "--profiles", str(pdir), "--prior", "wide",
-                         "--bias-instability", repr(bi)]) == 0
+                         "--bias-instability", repr(bi), "--accel-allowance", repr(ag)]) == 0
         prof = tomllib.loads((pdir / SERIAL / "current.toml").read_text())
         assert prof["fit"]["bias_instability_dps"] == bi
         assert prof["fit"]["bias_instability_source"] == "given (--bias-instability)"
-        cache[bi] = prof
-    return cache[bi]
+        assert prof["fit"]["accel_allowance_g"] == ag and prof["fit"]["accel_allowance_source"] == "given"
+        cache[(bi, ag)] = prof
+    return cache[(bi, ag)]
 
 
 def replay_profile(session, cap, capsys, name):

@@ -24,7 +24,7 @@ import numpy as np
 import pytest
 
 from benchtool import so3
-from benchtool import segment
+from benchtool import segment, sensors
 from benchtool.batch import SampleBatch
 from benchtool.fit import threed
 from benchtool.fit.common import CROSS_IDX, FitData
@@ -183,7 +183,11 @@ def test_gravity_only_notes_say_which_parameters_the_prior_sets():
     # own sigma (0.001, the gyro's axis-to-axis figure): the prior sets some of them, and says so
     ses = sim.simulate_session(3, tracks=5)
     b = without_mag(decode_bytes(ses.data).batch)
-    r = threed.fit(FitData.from_batch(b, segment.from_steps(b, ses.steps)), prior_cross_sigma=0.001)
+    # the data are the simulated ADIS16405's: its accelerometer allowance, as --accel-allowance gives
+    # it (a bare physical batch would get an unknown IMU's wide one)
+    adis_g = sensors.default().accel_sys_sigma_g
+    r = threed.fit(FitData.from_batch(b, segment.from_steps(b, ses.steps), accel_sys_sigma_g=adis_g),
+                   prior_cross_sigma=0.001)
     assert all(t.gravity_only for t in r.tracks)
     dom = next(n for n in r.notes if n.startswith("not determined by these tracks (the "))
     frac = r.extra["prior_fraction"]
@@ -199,7 +203,7 @@ def test_gravity_only_notes_say_which_parameters_the_prior_sets():
     # the data-alone sigma of a prior-set parameter is well above the prior's (0.001)
     assert all(r.extra["sigma_data"][k] > 0.001 for k in prior_set_names(r))
     # the wide prior leaves the sigma to the data: larger, and no parameter prior-dominated
-    w = analyse(b, ses.steps, prior="wide").fit
+    w = analyse(b, ses.steps, prior="wide", accel_allowance_g=adis_g).fit
     assert np.all(w.cross_sigma[~np.eye(3, dtype=bool)] > r.cross_sigma[~np.eye(3, dtype=bool)])
     assert max(w.extra["prior_fraction"].values()) < 0.01
 

@@ -155,6 +155,7 @@ class ReferenceCalibration:
     accel_cal: refcal.AccelCalibration | None = None
     report: dict = field(default_factory=dict)  # FitData.calibration
     notes: list = field(default_factory=list)
+    allowance_source: str = ""  # where accel_sys_sigma_g comes from
 
 
 def calibrate_references(x: SessionArrays, means: RestMeans, *, calibrate_mag: bool = True,
@@ -169,11 +170,15 @@ def calibrate_references(x: SessionArrays, means: RestMeans, *, calibrate_mag: b
     sys_g, _, source = accel_allowance(x.sensor)
     rc = ReferenceCalibration(means.accel_g, means.mag_gauss,
                               sys_g if accel_sys_sigma_g is None else float(accel_sys_sigma_g), 0)
+    rc.allowance_source = source if accel_sys_sigma_g is None else "given"
     if not means.have_mag:
         rc.notes.append(f"no magnetic field measured (|B| < {MIN_FIELD_GAUSS} gauss): every track gravity only")
     if calibrate_mag and means.have_mag:
         _calibrate_mag(rc, x, means)
     _calibrate_accel(rc, means, calibrate_accel, accel_model, accel_sys_sigma_g, mag_dip_tol_deg, x.sensor)
+    if accel_sys_sigma_g is None and rc.accel_cal is not None:
+        rc.allowance_source = (f"measured: {rc.accel_cal.n_poses} poses" if rc.accel_cal.level == "full" else
+                               f"measured ({rc.accel_cal.n_poses} poses), at least the misalignment's ({source})")
     if accel_sys_sigma_g is None and source.startswith("wide") and (rc.accel_cal is None or rc.accel_cal.level != "full"):
         rc.notes.append(f"accelerometer systematic allowance {rc.accel_sys_sigma_g * 1e3:.1f} mg per axis at each rest "
                         f"({source})")
