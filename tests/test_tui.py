@@ -45,7 +45,10 @@ async def press(pilot, key: str) -> None:
     await pilot.pause(0.02)
 
 
-async def wait_for(pilot, cond, timeout: float = 30.0) -> bool:
+HANG_S = 60.0  # bounds a real hang only: every wait below is on a state, not on the wall clock
+
+
+async def wait_for(pilot, cond, timeout: float = HANG_S) -> bool:
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
         if cond():
@@ -54,26 +57,42 @@ async def wait_for(pilot, cond, timeout: float = 30.0) -> bool:
     return cond()
 
 
+async def wait_on(pilot, cond, what: str, timeout: float = HANG_S) -> None:
+    """Wait for ``cond`` (a state of the app or the engine); fail naming ``what`` after a hang."""
+    assert await wait_for(pilot, cond, timeout), f"{what}: not within {timeout:g} s"
+
+
 def screen_text(app) -> str:
     return "\n".join(strip.text.rstrip() for strip in app.screen._compositor.render_strips())
 
 
-def live_session(tmp_path, *, seed=1, plan=(), **sections):
+WARM_C = 34.0  # a unit already at the procedure's 34 °C: a 5 s warm-up, for tests that do not judge it
+
+
+def live_session(tmp_path, *, seed=1, plan=(), start_temp_c=None, **sections):
     proc = load_procedure(short_procedure(tmp_path / "p.toml", simulate={"tracks": list(plan)}, **sections))
-    bench = SimBench(seed=seed, speed=SPEED)
+    bench = SimBench(seed=seed, speed=SPEED, start_temp_c=start_temp_c)
     eng = run_session(proc, bench=bench, capture_dir=tmp_path / "cap", profiles_dir=tmp_path / "profiles",
                       auto=False)
     return eng, bench, SessionApp(eng, simulated=True, speed=SPEED)
 
 
-async def operate(pilot, eng, *, stop=None, on_failed=None, timeout: float = 60.0) -> None:
+async def operate(pilot, eng, *, stop=None, on_failed=None, timeout: float = 1800.0) -> None:
     """The operator: Enter when a step is done, Space when a track is ready; ``on_failed`` decides
-    at a failed step (default: r); returns when ``stop(state)`` or the session ends."""
+    at a failed step (default: r); returns when ``stop(state)`` or the session ends. A hang is the
+    session's sample time standing still for HANG_S (a loaded machine only slows it down);
+    ``timeout`` caps the whole."""
     t0 = time.monotonic()
     last = None
+    progress = (None, t0)  # (sample time, when it last moved)
     while time.monotonic() - t0 < timeout:
         await pilot.pause(0.03)
         st = eng.latest
+        now = time.monotonic()
+        if st is None or st.sample_time_s != progress[0]:
+            progress = (st and st.sample_time_s, now)
+        elif now - progress[1] > HANG_S:
+            raise AssertionError(f"the session stood still for {HANG_S:g} s at {st.step} {st.status}: {st.message}")
         if st is None:
             continue
         if st.finished or (stop is not None and stop(st)):
@@ -102,7 +121,7 @@ async def operate(pilot, eng, *, stop=None, on_failed=None, timeout: float = 60.
 
 
 def test_whole_session_with_a_rejected_track_redone(tmp_path):
-    eng, bench, app = live_session(tmp_path, seed=1, plan=["normal", "saturating"])
+    eng, bench, app = live_session(tmp_path, seed=1, plan=["normal", "saturating"], start_temp_c=WARM_C)
     seen = {}
 
     async def on_failed(pilot, st):
@@ -112,9 +131,9 @@ def test_whole_session_with_a_rejected_track_redone(tmp_path):
 
     async def run():
         async with app.run_test(size=SIZE) as pilot:
-            await operate(pilot, eng, on_failed=on_failed, timeout=240)  # 8 tracks
+            await operate(pilot, eng, on_failed=on_failed)  # 8 tracks
             assert eng.finished.is_set()
-            await wait_for(pilot, lambda: "SESSION PASS" in screen_text(app), 5)
+            await wait_on(pilot, lambda: "SESSION PASS" in screen_text(app), "the end screen")
             seen["end"] = screen_text(app)
             await press(pilot, "enter")  # quit
             await pilot.pause(0.1)
@@ -132,7 +151,7 @@ def test_whole_session_with_a_rejected_track_redone(tmp_path):
     reps = eng.latest.track_reports
     assert sorted(r["track"] for r in reps if r["accepted"]) == list(range(1, eng.p.tracks.count + 1))
     rejected = [r for r in reps if not r["accepted"]]
-    assert rejected and rejected[0]["track"] == 2 and rejected[0]["hand"] == "saturating"
+    assert rejected and rejected[0]["track"] == 2 and rejected[0]["hand"] == "saturating", [(r["name"], r.get("reason")) for r in rejected]
     prof = tomllib.loads((tmp_path / "profiles" / "SIM-00001" / "current.toml").read_text())
     assert prof["session"]["outcome"] == "pass" and prof["session"]["auto"] is False
     ev = events_of(tmp_path / "cap")
@@ -142,22 +161,27 @@ def test_whole_session_with_a_rejected_track_redone(tmp_path):
 
 
 def test_quit_asks_first_then_aborts_keeping_the_capture(tmp_path):
-    eng, bench, app = live_session(tmp_path, seed=2)
+    # a warm-up that cannot pass while the test asks and answers (an hour's stability window): the
+    # abort lands in it however slowly a loaded machine runs the dialogue (at 20x the default
+    # criterion passed in 3 s of wall time)
+    eng, bench, app = live_session(tmp_path, seed=2, warmup={"stability_window_s": 3600.0})
 
     async def run():
         async with app.run_test(size=SIZE) as pilot:
             await operate(pilot, eng, stop=lambda st: st.step == "warmup")
             await press(pilot, "q")
-            await wait_for(pilot, lambda: isinstance(app.screen, ConfirmScreen), 5)
-            assert "Abort the session?" in screen_text(app) and "kept" in screen_text(app)
+            # the question on screen (the screen pushed, then drawn: each waited on, not a fixed time)
+            await wait_on(pilot, lambda: isinstance(app.screen, ConfirmScreen), "q: the confirm screen")
+            await wait_on(pilot, lambda: "Abort the session?" in screen_text(app), "q: the question drawn")
+            assert "kept" in screen_text(app)
             await press(pilot, "n")  # changed my mind
-            await wait_for(pilot, lambda: not isinstance(app.screen, ConfirmScreen), 5)
+            await wait_on(pilot, lambda: not isinstance(app.screen, ConfirmScreen), "n: the confirm screen gone")
             assert not eng.finished.is_set()
             await press(pilot, "ctrl+c")
-            await wait_for(pilot, lambda: isinstance(app.screen, ConfirmScreen), 5)
+            await wait_on(pilot, lambda: isinstance(app.screen, ConfirmScreen), "ctrl+c: the confirm screen")
             await press(pilot, "y")
-            await wait_for(pilot, lambda: eng.finished.is_set(), 10)
-            await pilot.pause(0.2)
+            await wait_on(pilot, lambda: eng.finished.is_set(), "y: the session ended")
+            await wait_on(pilot, lambda: app.return_value is not None, "y: the app's result")
         return app.return_value
 
     try:
@@ -175,7 +199,7 @@ def test_quit_asks_first_then_aborts_keeping_the_capture(tmp_path):
 
 
 def test_unplugged_cable_shows_a_message_and_reconnects(tmp_path):
-    eng, bench, app = live_session(tmp_path, seed=3, static={"duration_s": 15.0})
+    eng, bench, app = live_session(tmp_path, seed=3, start_temp_c=WARM_C, static={"duration_s": 15.0})
     seen = {}
 
     async def run():
@@ -183,24 +207,33 @@ def test_unplugged_cable_shows_a_message_and_reconnects(tmp_path):
             await operate(pilot, eng, stop=lambda st: st.step == "static" and (st.progress or 0) > 0.2)
             t0 = time.monotonic()
             bench.unplug()
-            assert await wait_for(pilot, lambda: "disconnected" in screen_text(app), 2.0), "no message within 2 s"
+            slept, n = 0.0, 0  # how long the test's own 30 ms pauses took: how starved this process is
+            while "disconnected" not in screen_text(app):
+                assert time.monotonic() - t0 < HANG_S, f"no disconnected message in {HANG_S:g} s"
+                a = time.monotonic()
+                await pilot.pause(0.03)
+                slept, n = slept + time.monotonic() - a, n + 1
             seen["dt"] = time.monotonic() - t0
+            seen["slowdown"] = slept / (0.03 * n) if n else 1.0
             seen["text"] = screen_text(app)
             await press(pilot, "r")  # reconnect (the simulated bridge comes back on a new pty) and redo
-            await wait_for(pilot, lambda: eng.latest.link_problem is None and eng.latest.step == "static"
-                           and eng.latest.status == "running", 10)
+            await wait_on(pilot, lambda: eng.latest.link_problem is None and eng.latest.step == "static"
+                          and eng.latest.status == "running", "r: reconnected, the static step redone")
             await operate(pilot, eng, stop=lambda st: st.step == "attitude")
             await press(pilot, "q")
-            await wait_for(pilot, lambda: isinstance(app.screen, ConfirmScreen), 5)
+            await wait_on(pilot, lambda: isinstance(app.screen, ConfirmScreen), "q: the confirm screen")
             await press(pilot, "y")
-            await wait_for(pilot, lambda: eng.finished.is_set(), 10)
+            await wait_on(pilot, lambda: eng.finished.is_set(), "y: the session ended")
 
     try:
         asyncio.run(run())
     finally:
         bench.stop()
         eng.capture.close()
-    assert seen["dt"] < 2.0
+    # on screen within 2 s (the port's closing read at once, not the 1.5 s stall detector: the message
+    # says "disconnected"); a machine that runs this process's own 30 ms polls k times slower gets
+    # k times that (a quiet machine: k about 1)
+    assert seen["dt"] < 2.0 * max(1.0, seen["slowdown"]), seen
     assert "capture so far is kept" in seen["text"] and "r: reconnect" in seen["text"]
     ev = events_of(tmp_path / "cap")
     st = [e for e in ev if e["event"] == "step_end" and e["step"] == "static"]
@@ -210,10 +243,30 @@ def test_unplugged_cable_shows_a_message_and_reconnects(tmp_path):
 # --- snapshots (deterministic states from the in-process feed) --------------------------------------
 
 
-@pytest.fixture(scope="module")
+@pytest.fixture(scope="session")
 def frozen_states(tmp_path_factory):
     """States of an operator-driven session on the deterministic feed (seed 1), frozen at the
-    warm-up (60 %), during track 2's motion and at the results; paths replaced by fixed ones."""
+    warm-up (60 %), during track 2's motion and at the results; paths replaced by fixed ones.
+    Built once per run: under pytest-xdist the first worker to need them builds them, the others
+    load its pickle (the same states: the feed is deterministic)."""
+    import fcntl
+    import os
+    import pickle
+
+    if os.environ.get("PYTEST_XDIST_WORKER") is None:
+        return _build_frozen_states(tmp_path_factory)
+    shared = tmp_path_factory.getbasetemp().parent  # the run's directory, common to the workers
+    with open(shared / "frozen_states.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        cached = shared / "frozen_states.pickle"
+        if cached.exists():
+            return pickle.loads(cached.read_bytes())
+        states = _build_frozen_states(tmp_path_factory)
+        cached.write_bytes(pickle.dumps(states))
+        return states
+
+
+def _build_frozen_states(tmp_path_factory):
     tmp = tmp_path_factory.mktemp("frozen")
     proc = load_procedure(short_procedure(tmp / "p.toml"))
     sen = SimulatedADIS16405(1)
@@ -322,9 +375,9 @@ def assert_fits(app, st=None) -> str:
 class Fed:
     """An engine fed chunk by chunk from the test, the app on top."""
 
-    def __init__(self, tmp_path, *, seed=1, plan=(), **sections):
+    def __init__(self, tmp_path, *, seed=1, plan=(), start_temp_c=None, **sections):
         proc = load_procedure(short_procedure(tmp_path / "p.toml", simulate={"tracks": list(plan)}, **sections))
-        self.sen = SimulatedADIS16405(seed)
+        self.sen = SimulatedADIS16405(seed, start_temp_c=start_temp_c)
         self.cw = CaptureWriter(tmp_path / "cap")
         self.eng = Engine(proc, self.cw, profiles_dir=tmp_path / "profiles", hand=SimulatedHand(self.sen, plan),
                           auto=False, source_label="simulated")
@@ -358,10 +411,10 @@ class Fed:
                              f"{eng.latest.message}")
 
     async def settle(self, pilot):
-        for _ in range(100):
-            if self.eng._q.qsize() == 0:
-                break
-            await pilot.pause(0.01)
+        """Until the engine has taken every chunk fed and the app has drawn its latest state."""
+        app, eng = self.app, self.eng
+        await wait_on(pilot, lambda: eng._q.qsize() == 0 and app._latest is eng.latest and not app._posted,
+                      "the engine's latest state drawn")
         await pilot.pause(0.15)
 
     def close(self):
@@ -383,7 +436,7 @@ def _run_app(fed, body):
 
 
 def test_pilot_motion_during_static_then_completes(tmp_path):
-    fed = Fed(tmp_path, static={"duration_s": 10.0})
+    fed = Fed(tmp_path, start_temp_c=WARM_C, static={"duration_s": 10.0})
     seen = {}
 
     async def body(pilot):
@@ -407,7 +460,7 @@ def test_pilot_motion_during_static_then_completes(tmp_path):
 
 
 def test_pilot_saturation_rejects_within_a_second_of_the_peak(tmp_path):
-    fed = Fed(tmp_path, plan=["saturating"])
+    fed = Fed(tmp_path, plan=["saturating"], start_temp_c=WARM_C)
     seen = {}
 
     async def body(pilot):
@@ -444,7 +497,7 @@ def test_pilot_magnetic_disturbance_shown_at_the_attitude_and_in_a_track(tmp_pat
     # the paper's three tracks: what is shown on screen when a magnet is near, not the track count
     # (with the default 8, the magnet's samples in the kept track 2 stay in the magnetometer's
     # self-calibration and a later track reads a 1° dip change: a known defect, see the report)
-    fed = Fed(tmp_path, attitude={"duration_s": 3.0}, tracks={"count": 3})
+    fed = Fed(tmp_path, start_temp_c=WARM_C, attitude={"duration_s": 3.0}, tracks={"count": 3})
     seen = {}
 
     def magnet_in_track2(st):
@@ -489,7 +542,7 @@ def test_pilot_link_lost_and_resumed(tmp_path):
     from benchtool.batch import SampleBatch
     from benchtool.sources.serial_source import LinkStats, SourceUpdate
 
-    fed = Fed(tmp_path, static={"duration_s": 10.0})
+    fed = Fed(tmp_path, start_temp_c=WARM_C, static={"duration_s": 10.0})
     seen = {}
 
     async def body(pilot):
@@ -530,14 +583,14 @@ def test_pilot_small_defects_of_the_first_trial(tmp_path):
         await fed.run(pilot, lambda st: st.step == "warmup" and st.sample_time_s > 12)
         # an empty override reason is refused, and the screen says so
         await press(pilot, "o")
-        await wait_for(pilot, lambda: isinstance(app.screen, ReasonScreen), 5)
+        await wait_on(pilot, lambda: isinstance(app.screen, ReasonScreen), "o: the reason screen")
         await press(pilot, "enter")
-        await pilot.pause(0.1)
+        await wait_on(pilot, lambda: "A reason is needed" in screen_text(app), "an empty reason refused")
         seen["empty_reason"] = screen_text(app)
         for ch in "heater broken":
             await press(pilot, ch if ch != " " else "space")
         await press(pilot, "enter")
-        await wait_for(pilot, lambda: not isinstance(app.screen, ReasonScreen), 5)
+        await wait_on(pilot, lambda: not isinstance(app.screen, ReasonScreen), "the reason screen gone")
         await fed.run(pilot, lambda st: st.step == "static", max_s=20)
         await fed.settle(pilot)
         seen["overridden_bar"] = screen_text(app).splitlines()[1]
@@ -552,11 +605,11 @@ def test_pilot_small_defects_of_the_first_trial(tmp_path):
         seen["accepted1"] = assert_fits(app)
         # the command palette's Quit asks first
         await app.action_quit()
-        await wait_for(pilot, lambda: isinstance(app.screen, ConfirmScreen), 5)
-        await wait_for(pilot, lambda: "Abort" in screen_text(app), 5)
+        await wait_on(pilot, lambda: isinstance(app.screen, ConfirmScreen), "quit: the confirm screen")
+        await wait_on(pilot, lambda: "Abort" in screen_text(app), "quit: the question drawn")
         seen["palette_quit"] = screen_text(app)
         await press(pilot, "n")
-        await wait_for(pilot, lambda: not isinstance(app.screen, ConfirmScreen), 5)
+        await wait_on(pilot, lambda: not isinstance(app.screen, ConfirmScreen), "n: the confirm screen gone")
         assert not fed.eng.finished.is_set()
 
         def extra_on_fit_failure(st):
