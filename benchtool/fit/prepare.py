@@ -30,7 +30,7 @@ from ..batch import SampleBatch
 from ..segment import Segments
 from .. import sensors
 from . import reference as refcal
-from .common import (ACCEL_MISALIGN_SIGMA_G, ACCEL_SCALE_MIN_POSES, ACCEL_SYS_SIGMA_G, MIN_FIELD_GAUSS, FitData,
+from .common import (ACCEL_SCALE_MIN_POSES, MIN_FIELD_GAUSS, FitData, accel_allowance,
                      NoiseStats, RestData, StaticData, TrackData, _std, measured_bias_instability_dps, noise_density,
                      rotations)
 
@@ -51,6 +51,7 @@ class SessionArrays:
     seq: np.ndarray
     t_us: np.ndarray
     fs: float  # sample rate (Hz)
+    sensor: object = sensors.default()  # the batch's SensorModel (None: an imported recording's other IMU)
 
 
 def session_arrays(batch: SampleBatch, segments: Segments) -> SessionArrays:
@@ -59,7 +60,7 @@ def session_arrays(batch: SampleBatch, segments: Segments) -> SessionArrays:
     fs = seg.sample_rate_hz if np.isfinite(seg.sample_rate_hz) else 1e6 / float(np.median(np.diff(batch.t_us)))
     off, src, seg = seg.for_fit(batch)
     return SessionArrays(seg, off, src.t_s, src.gyro_dps, src.accel_g, src.mag_gauss, src.temp_c, src.seq, src.t_us,
-                         fs)
+                         fs, getattr(batch, "sensor", None))
 
 
 def static_statistics(x: SessionArrays) -> tuple[NoiseStats, StaticData]:
@@ -94,8 +95,8 @@ def bias_instability(batch: SampleBatch, static_gyro_dps: np.ndarray, fs: float,
             bi, why = measured_bias_instability_dps(static_gyro_dps, fs)
             bias_instability_dps = bi
             bi_source = f"measured: {why}"
-            notes.append(f"in-run bias instability of this IMU: {why} (the ADIS16405's datasheet "
-                         f"figure does not apply; give your IMU's with --bias-instability)")
+            notes.append(f"in-run bias instability of this IMU: {why} (imported IMU, no datasheet figure here: "
+                         f"give your IMU's with --bias-instability)")
         else:
             sensor = getattr(batch, "sensor", None) or sensors.default()
             bias_instability_dps = sensor.bias_stability_dps
@@ -154,6 +155,7 @@ class ReferenceCalibration:
     accel_cal: refcal.AccelCalibration | None = None
     report: dict = field(default_factory=dict)  # FitData.calibration
     notes: list = field(default_factory=list)
+    allowance_source: str = ""  # where accel_sys_sigma_g comes from
     # tracks whose rests are not in the session's one field (name -> why): left out of the
     # magnetometer's calibration, gravity only (:func:`field_changes`)
     mag_disturbed: dict = field(default_factory=dict)
@@ -165,7 +167,10 @@ def calibrate_references(x: SessionArrays, means: RestMeans, *, calibrate_mag: b
                          accel_sys_sigma_g: float | None = None, mag_rel_tol: float = 0.01,
                          mag_dip_tol_deg: float = 0.5) -> ReferenceCalibration:
     """The magnetometer (hard and soft iron, :func:`_calibrate_mag`), then the accelerometer
-    (:func:`_calibrate_accel`), each applied to the rests' means.
+    (:func:`_calibrate_accel`), each applied to the rests' means. The accelerometer's systematic
+    allowance (``accel_sys_sigma_g`` None) is the batch's sensor model's
+    (:func:`benchtool.fit.common.accel_allowance`; the wide one for an imported IMU, said in the
+    notes) until a calibration from many poses measures its own.
 
     The magnetometer's ellipsoid is one field's: the tracks whose rests do not read the session's
     field (:func:`field_changes`: a magnet put near the bench, for a while or for good) are left
@@ -256,14 +261,23 @@ def _references(x: SessionArrays, means: RestMeans, left_out: dict, in_field, *,
     """One pass of :func:`calibrate_references`: the tracks ``left_out`` not in the magnetometer's
     fit, the dips of the rests ``in_field`` (a mask over ``means.items``; all when None) alone in
     the accelerometer's."""
+    sys_g, _, source = accel_allowance(x.sensor)
     rc = ReferenceCalibration(means.accel_g, means.mag_gauss,
-                              ACCEL_SYS_SIGMA_G if accel_sys_sigma_g is None else float(accel_sys_sigma_g), 0)
+                              sys_g if accel_sys_sigma_g is None else float(accel_sys_sigma_g), 0)
+    rc.allowance_source = source if accel_sys_sigma_g is None else "given"
     if not means.have_mag:
         rc.notes.append(f"no magnetic field measured (|B| < {MIN_FIELD_GAUSS} gauss): every track gravity only")
     if calibrate_mag and means.have_mag:
         _calibrate_mag(rc, x, means, left_out)
     rc.in_field = in_field if rc.mag_cal is not None else None
-    _calibrate_accel(rc, means, calibrate_accel, accel_model, accel_sys_sigma_g, mag_dip_tol_deg, rc.in_field)
+    _calibrate_accel(rc, means, calibrate_accel, accel_model, accel_sys_sigma_g, mag_dip_tol_deg, rc.in_field,
+                     x.sensor)
+    if accel_sys_sigma_g is None and rc.accel_cal is not None:
+        rc.allowance_source = (f"measured: {rc.accel_cal.n_poses} poses" if rc.accel_cal.level == "full" else
+                               f"measured ({rc.accel_cal.n_poses} poses), at least the misalignment's ({source})")
+    if accel_sys_sigma_g is None and source.startswith("wide") and (rc.accel_cal is None or rc.accel_cal.level != "full"):
+        rc.notes.append(f"accelerometer systematic allowance {rc.accel_sys_sigma_g * 1e3:.1f} mg per axis at each rest "
+                        f"({source})")
     rc.report["n_poses"] = rc.n_poses
     return rc
 
@@ -360,7 +374,8 @@ def _field_check(x: SessionArrays, means: RestMeans, refs: ReferenceCalibration,
 
 
 def _calibrate_accel(rc: ReferenceCalibration, means: RestMeans, calibrate_accel: bool, accel_model: str,
-                     accel_sys_sigma_g: float | None, mag_dip_tol_deg: float, dip_rests=None) -> None:
+                     accel_sys_sigma_g: float | None, mag_dip_tol_deg: float, dip_rests=None,
+                     sensor=sensors.default()) -> None:
     """With enough distinct poses (``accel_model`` "auto") bias, scale and misalignment, else (or when
     that fails) the bias alone; each applied to the rests' accelerometer means. ``dip_rests``: the
     rests in the session's one field (a mask; all when None): the others' dip does not enter."""
@@ -389,11 +404,11 @@ def _calibrate_accel(rc: ReferenceCalibration, means: RestMeans, calibrate_accel
             if have_mag:
                 rc.mag_gauss = ac.apply_mag(mm)
             if accel_sys_sigma_g is None:
-                # bias and scale only: the misalignment (the larger part of ACCEL_SYS_SIGMA_G)
+                # bias and scale only: the misalignment (the larger part of the allowance)
                 # is still in the references, whatever the |g| scatter says (6 poses for 6
                 # parameters leave it no room to show)
                 rc.accel_sys_sigma_g = ac.sys_sigma_g if ac.level == "full" else max(ac.sys_sigma_g,
-                                                                                     ACCEL_MISALIGN_SIGMA_G)
+                                                                                     accel_allowance(sensor)[1])
             what = "bias, scale and misalignment" if ac.level == "full" else "bias and scale (too few poses for the misalignment)"
             rc.notes.append(f"accelerometer {what} from {n_poses} poses ({ac.n_rests} rests): bias "
                             f"{np.round(ac.bias_g * 1e3, 1).tolist()} mg, scale {np.round(ac.scale * 1e6).astype(int).tolist()} ppm; "
