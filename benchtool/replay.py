@@ -65,27 +65,25 @@ def prior_for(batch, prior: str = "auto") -> dict:
     raise BenchtoolError(f"unknown prior {prior!r} ({', '.join(PRIORS)})")
 
 
-def check_bias_instability(v: float | None) -> float | None:
-    """``--bias-instability``: None (the default figure) or a finite number >= 0 (°/s)."""
+def _nonnegative_option(v: float | None, flag: str, what: str) -> float | None:
+    """An optional figure given on the command line: None (the default) or a finite number >= 0."""
     if v is None:
         return None
     v = float(v)
     if not (math.isfinite(v) and v >= 0.0):
-        raise BenchtoolError(f"--bias-instability {v:g}: must be a finite number >= 0 (°/s; your IMU's in-run "
-                             f"bias instability)")
+        raise BenchtoolError(f"{flag} {v:g}: must be a finite number >= 0 ({what})")
     return v
+
+
+def check_bias_instability(v: float | None) -> float | None:
+    """``--bias-instability``: None (the default figure) or a finite number >= 0 (°/s)."""
+    return _nonnegative_option(v, "--bias-instability", "°/s; your IMU's in-run bias instability")
 
 
 def check_accel_allowance(v: float | None) -> float | None:
     """``--accel-allowance``: None (the sensor model's figure, the wide one for an imported IMU) or a
     finite number >= 0 (g)."""
-    if v is None:
-        return None
-    v = float(v)
-    if not (math.isfinite(v) and v >= 0.0):
-        raise BenchtoolError(f"--accel-allowance {v:g}: must be a finite number >= 0 (g; your accelerometer's "
-                             f"systematic error at a rest after its bias)")
-    return v
+    return _nonnegative_option(v, "--accel-allowance", "g; your accelerometer's systematic error at a rest after its bias")
 
 
 def analyse(batch: SampleBatch, steps: list | None = None, *, method: str = "3d",
