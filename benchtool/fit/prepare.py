@@ -342,9 +342,15 @@ def _field_check(x: SessionArrays, means: RestMeans, refs: ReferenceCalibration,
     D = np.degrees(np.arcsin(np.clip(-(a * m).sum(axis=1) / (gn * B), -1.0, 1.0)))
     sB = np.asarray(means.mag_sigma_gauss, float)
     sD = np.degrees(np.hypot(sa / gn, sB / B))
-    ok = ((np.abs(B[:, None] - B[None]) <= np.maximum(nsigma * np.hypot(sB[:, None], sB[None]),
-                                                       rel_tol * 0.5 * (B[:, None] + B[None])))
-          & (np.abs(D[:, None] - D[None]) <= np.maximum(nsigma * np.hypot(sD[:, None], sD[None]), dip_tol_deg)))
+
+    def lim_B(i, j):  # how far two rests' |B| may differ (gauss), as magnetic_consistency has it
+        return np.maximum(nsigma * np.hypot(sB[i], sB[j]), rel_tol * 0.5 * (B[i] + B[j]))
+
+    def lim_D(i, j):  # ... and their dips (deg)
+        return np.maximum(nsigma * np.hypot(sD[i], sD[j]), dip_tol_deg)
+
+    r, c = np.arange(len(B))[:, None], np.arange(len(B))[None, :]
+    ok = (np.abs(B[r] - B[c]) <= lim_B(r, c)) & (np.abs(D[r] - D[c]) <= lim_D(r, c))
     at = {name: i for i, (name, _, _) in enumerate(means.items)}
     pairs = [(ts.name, at.get(f"{ts.name}.start"), at.get(f"{ts.name}.end")) for ts in x.segments.tracks]
     pairs = [(n, i, j) for n, i, j in pairs if i is not None and j is not None]
@@ -356,8 +362,7 @@ def _field_check(x: SessionArrays, means: RestMeans, refs: ReferenceCalibration,
     B0, D0 = float(np.median(B[main])), float(np.median(D[main]))
     off = np.maximum(np.abs(B - B0) / np.maximum(nsigma * sB, rel_tol * B0),
                      np.abs(D - D0) / np.maximum(nsigma * sD, dip_tol_deg))
-    pair = np.maximum(np.abs(B[I] - B[J]) / np.maximum(nsigma * np.hypot(sB[I], sB[J]), rel_tol * 0.5 * (B[I] + B[J])),
-                      np.abs(D[I] - D[J]) / np.maximum(nsigma * np.hypot(sD[I], sD[J]), dip_tol_deg))
+    pair = np.maximum(np.abs(B[I] - B[J]) / lim_B(I, J), np.abs(D[I] - D[J]) / lim_D(I, J))
     out = {}
     for (name, i, j), pk in zip(pairs, pair):
         bad = [f"{where} rest |B| {B[k]:.4f} gauss, dip {D[k]:.2f}°" for k, where in ((i, "start"), (j, "end"))
@@ -365,10 +370,8 @@ def _field_check(x: SessionArrays, means: RestMeans, refs: ReferenceCalibration,
         if bad:
             out[name] = ("; ".join(bad) + f"; the session's {B0:.4f} gauss, {D0:.2f}°", float(max(off[i], off[j])))
         elif pk > 1.0:  # as :func:`benchtool.attitude.magnetic_consistency` says it
-            why = [f"|B| {B[i]:.4f} vs {B[j]:.4f} gauss" if abs(B[i] - B[j]) > max(
-                nsigma * math.hypot(sB[i], sB[j]), rel_tol * 0.5 * (B[i] + B[j])) else "",
-                   f"dip {D[i]:.2f} vs {D[j]:.2f} deg" if abs(D[i] - D[j]) > max(
-                nsigma * math.hypot(sD[i], sD[j]), dip_tol_deg) else ""]
+            why = [f"|B| {B[i]:.4f} vs {B[j]:.4f} gauss" if abs(B[i] - B[j]) > lim_B(i, j) else "",
+                   f"dip {D[i]:.2f} vs {D[j]:.2f} deg" if abs(D[i] - D[j]) > lim_D(i, j) else ""]
             out[name] = (", ".join(w for w in why if w), float(pk))
     return out, off <= 1.0, (B, D, B0, D0)
 

@@ -56,7 +56,7 @@ import numpy as np
 from .. import BenchtoolError
 from .. import so3
 from .. import sensors
-from .common import (KCOLS, PARAM_NAMES, FitData, FitResult, g_sensitivity_excitation, pack, rotations,
+from .common import (KCOLS, PARAM_NAMES, WIDE_SOURCE, FitData, FitResult, g_sensitivity_excitation, pack, rotations,
                      sigmas_from_cov, theta_to_k, track_results, unpack)
 
 RAD = math.pi / 180.0
@@ -359,7 +359,7 @@ def prior_g_sigma_for(sensor) -> tuple[float, str]:
     """(σ °/s/g, where it comes from) of the g-sensitivity prior for a batch's sensor model (None:
     an imported recording's other IMU: the wide one)."""
     if sensor is None:
-        return PRIOR_WIDE_G_SIGMA, "wide: imported IMU, no datasheet"
+        return PRIOR_WIDE_G_SIGMA, WIDE_SOURCE
     return float(sensor.prior_g_sigma_dps_per_g), f"10x the {sensor.name}'s datasheet figure"
 FULL_PARAM_NAMES = PARAM_NAMES + tuple(f"g_sens_{a}{b}" for a in "xyz" for b in "xyz")
 
