@@ -233,20 +233,52 @@ def _tau_grid(L: np.ndarray, duration_s: float) -> np.ndarray:
     return np.geomspace(lo, hi, 11)
 
 
-def fit_noise(Y: np.ndarray, X: np.ndarray, tc: np.ndarray, L: np.ndarray, white: np.ndarray,
+class BlockCov:
+    """The wander's block covariances (:func:`_gm_block_cov`) of one set of blocks, per tau, and
+    their eigendecompositions, each computed once: the noise fits, the lag, the orders and the band
+    of one thermal fit all ask for the same few taus of :func:`_tau_grid`."""
+
+    def __init__(self, tc: np.ndarray, L: np.ndarray):
+        self.tc, self.L = tc, L
+        self._k: dict[float, np.ndarray] = {}
+        self._eig: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+
+    def k(self, tau: float) -> np.ndarray:
+        """The covariance per unit variance (shared: callers do not modify it)."""
+        tau = float(tau)
+        if tau not in self._k:
+            self._k[tau] = _gm_block_cov(self.tc, self.L, tau)
+        return self._k[tau]
+
+    def eig(self, tau: float) -> tuple[np.ndarray, np.ndarray]:
+        """(eigenvalues floored at 0, eigenvectors) of :meth:`k`."""
+        tau = float(tau)
+        if tau not in self._eig:
+            lam, Q = np.linalg.eigh(self.k(tau))
+            self._eig[tau] = np.maximum(lam, 0.0), Q
+        return self._eig[tau]
+
+    def s(self, sigma: float, tau: float, white: np.ndarray) -> np.ndarray:
+        """The block means' covariance: wander ``sigma``, ``tau`` and each block's white variance."""
+        S = sigma ** 2 * self.k(tau)
+        S[np.diag_indices_from(S)] += white
+        return S
+
+
+def fit_noise(Y: np.ndarray, X: np.ndarray, bc: BlockCov, white: np.ndarray,
               duration_s: float) -> list[NoiseModel]:
     """Restricted maximum-likelihood (REML) wander sigma and tau per column of ``Y`` (the polynomial ``X`` profiled
     out; the white noise of each column taken as its blocks' mean white variance, measured).
     The wander's covariance depends on tau only, so one eigendecomposition per tau of a grid
-    serves every axis and every sigma (then a 1-D search over sigma)."""
+    (``bc``'s, shared by every call on the same blocks) serves every axis and every sigma (then a
+    1-D search over sigma)."""
     from scipy.optimize import minimize_scalar
 
     m, na = Y.shape
     v = white.mean(axis=0)  # (na,)
     grid = [[] for _ in range(na)]
-    for tau in _tau_grid(L, duration_s):
-        lam, Q = np.linalg.eigh(_gm_block_cov(tc, L, tau))
-        lam = np.maximum(lam, 0.0)
+    for tau in _tau_grid(bc.L, duration_s):
+        lam, Q = bc.eig(tau)
         Xt = Q.T @ X
         Yt = Q.T @ Y
         for i in range(na):
@@ -278,19 +310,17 @@ def fit_noise(Y: np.ndarray, X: np.ndarray, tc: np.ndarray, L: np.ndarray, white
     return out
 
 
-def _widest_cov(y, X, tc, L, white, nm: NoiseModel, Xeval: np.ndarray):
+def _widest_cov(y, X, bc: BlockCov, white, nm: NoiseModel, Xeval: np.ndarray):
     """GLS coefficients under the REML noise model, and the coefficient covariance of the
     plausible noise model that gives the widest band over ``Xeval`` (mean variance)."""
-    S = nm.wander_sigma ** 2 * _gm_block_cov(tc, L, nm.wander_tau_s) + np.diag(white)
-    beta, cov, _, _ = _gls(y, X, S)
+    beta, cov, _, _ = _gls(y, X, bc.s(nm.wander_sigma, nm.wander_tau_s, white))
     wide = cov
     wv = float(np.einsum("nk,kl,nl->", Xeval, cov, Xeval))
     for sg, tau in nm.plausible:
         if (sg, tau) == (nm.wander_sigma, nm.wander_tau_s):
             continue
-        S2 = sg ** 2 * _gm_block_cov(tc, L, tau) + np.diag(white)
         try:
-            c2 = _gls(y, X, S2)[1]
+            c2 = _gls(y, X, bc.s(sg, tau, white))[1]
         except np.linalg.LinAlgError:
             continue
         v2 = float(np.einsum("nk,kl,nl->", Xeval, c2, Xeval))
@@ -438,14 +468,14 @@ def _order_for_span(span: float) -> int:
     return 3 if span >= MIN_SPAN_C else (2 if span >= 5.0 else 1)
 
 
-def _choose_lag(bm: StillBlocks, tref: float, noise: list) -> float:
+def _choose_lag(bm: StillBlocks, bc: BlockCov, tref: float, noise: list) -> float:
     """The reading's lag behind the die: the lag of a grid whose temperature ``T + lag dT/dt``
     fits best under the noise model estimated at lag 0 (-2 log L summed over the axes); kept at 0
     unless the best improves on it by more than 4 (the lag only matters while warming fast)."""
     if np.abs(bm.dtemp_c_per_s).max() * LAG_GRID_S[-1] < 0.05:
         return 0.0
-    chol = [np.linalg.cholesky(nm.wander_sigma ** 2 * _gm_block_cov(bm.t_s, bm.len_s, nm.wander_tau_s)
-                               + np.diag(bm.white_var[:, i])) for i, nm in enumerate(noise)]
+    chol = [np.linalg.cholesky(bc.s(nm.wander_sigma, nm.wander_tau_s, bm.white_var[:, i]))
+            for i, nm in enumerate(noise)]
     q = {}
     for lg in LAG_GRID_S:
         Te = bm.temp_c + lg * bm.dtemp_c_per_s
@@ -496,7 +526,8 @@ def _order_cap(span: float, distinct: int, max_order: int) -> tuple[int, str]:
     return cap, why
 
 
-def _fits_by_order(bm: StillBlocks, Te: np.ndarray, tref: float, cap: int, noise: list) -> tuple[dict, dict]:
+def _fits_by_order(bm: StillBlocks, bc: BlockCov, Te: np.ndarray, tref: float, cap: int,
+                   noise: list) -> tuple[dict, dict]:
     """The GLS fit of every order 1..cap, per axis ``(beta, cov, noise model)``, and Akaike's
     criterion of each order (relative to order 1)."""
     fits = {}
@@ -506,8 +537,7 @@ def _fits_by_order(bm: StillBlocks, Te: np.ndarray, tref: float, cap: int, noise
         per = []
         for i in range(3):
             nm = noise[i]
-            S = nm.wander_sigma ** 2 * _gm_block_cov(bm.t_s, bm.len_s, nm.wander_tau_s) + np.diag(bm.white_var[:, i])
-            beta, cov, _, _ = _gls(bm.y[:, i], X, S)
+            beta, cov, _, _ = _gls(bm.y[:, i], X, bc.s(nm.wander_sigma, nm.wander_tau_s, bm.white_var[:, i]))
             per.append((beta, cov, nm))
         fits[o] = per
         if o >= 2:
@@ -547,10 +577,11 @@ def fit_blocks(b: StillBlocks, *, quantity: str = "gyro", reference_temp_c: floa
     distinct = len(np.unique(Tq))
     duration = float(bm.t_s.max() - bm.t_s.min() + bm.len_s.max())
     span0 = float(np.ptp(bm.temp_c))
-    noise0 = fit_noise(bm.y, _design(bm.temp_c, reference_temp_c, _order_for_span(span0)), bm.t_s, bm.len_s,
-                       bm.white_var, duration)
+    bc = BlockCov(bm.t_s, bm.len_s)
+    noise0 = fit_noise(bm.y, _design(bm.temp_c, reference_temp_c, _order_for_span(span0)), bc, bm.white_var,
+                       duration)
     if lag_s is None:
-        lag_s = _choose_lag(bm, reference_temp_c, noise0)
+        lag_s = _choose_lag(bm, bc, reference_temp_c, noise0)
     Te_all = b.temp_c + lag_s * b.dtemp_c_per_s
     Te = bm.temp_c + lag_s * bm.dtemp_c_per_s
     t_min, t_max = float(Te_all.min()), float(Te_all.max())
@@ -565,15 +596,15 @@ def fit_blocks(b: StillBlocks, *, quantity: str = "gyro", reference_temp_c: floa
     if lag_s == 0.0 and cap == _order_for_span(span0):
         noise = noise0
     else:
-        noise = fit_noise(bm.y, _design(Te, reference_temp_c, cap), bm.t_s, bm.len_s, bm.white_var, duration)
+        noise = fit_noise(bm.y, _design(Te, reference_temp_c, cap), bc, bm.white_var, duration)
     Tgrid = np.linspace(Te.min(), Te.max(), 25)
-    fits, aic = _fits_by_order(bm, Te, reference_temp_c, cap, noise)
+    fits, aic = _fits_by_order(bm, bc, Te, reference_temp_c, cap, noise)
     order, reason = _choose_order(fits, aic, Tgrid, reference_temp_c, cap, max_order, why)
     X = _design(Te, reference_temp_c, order)
     Xg = _design(Tgrid, reference_temp_c, order)
     per = []
     for i in range(3):
-        beta, cov = _widest_cov(bm.y[:, i], X, bm.t_s, bm.len_s, bm.white_var[:, i], noise[i], Xg)
+        beta, cov = _widest_cov(bm.y[:, i], X, bc, bm.white_var[:, i], noise[i], Xg)
         per.append((beta, cov, noise[i]))
     sc = np.array([X_SCALE_C ** -k for k in range(order + 1)])
     coeffs = np.array([p[0] * sc for p in per])
