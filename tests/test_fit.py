@@ -544,3 +544,26 @@ def test_a_magnet_that_leaves_no_one_field_says_so(tmp_path):
                                              r"tracks to calibrate the magnetometer") as e:
         replay_capture(dump, save=False)
     assert "\n" not in str(e.value)
+
+
+def test_the_refusal_reads_the_disturbed_tracks_not_the_notes():
+    """Three tracks, a magnet left near the bench from track 2's motion on (the session's steps):
+    tracks 2 and 3 go gravity only, 7 of the 9 equations, and the refusal names them and the magnet
+    from the reference calibration's facts (``FitData.mag_disturbed``), whatever its notes say:
+    with the notes reworded, or gone, the refusal is the same (before: it matched the note's first
+    words and, without them, said only "gravity-only (magnetic disturbance or no magnetometer)")."""
+    ses, b = _magnet_session(1, 3, [(20.0 + 3.0 + 1.5 * 15.0, [0.05, -0.05, 0.04], None)])
+    data = FitData.from_batch(b, segment.from_steps(b, ses.steps))
+    assert list(data.mag_disturbed) == ["track2", "track3"] and data.mag_cal is not None
+
+    def refusal(notes):
+        data.notes = notes
+        with pytest.raises(BenchtoolError) as e:
+            threed.fit(data)
+        return str(e.value)
+
+    said = refusal(list(data.notes))
+    assert "2 gravity-only: the field changed at the rests of track2, track3 (a magnet near the bench? move it " \
+           "away and redo them)" in said and "\n" not in said, said
+    assert refusal([n.replace("the field", "the magnetic field") for n in data.notes]) == said
+    assert refusal([]) == said

@@ -100,11 +100,20 @@ def accel_allowance(sensor) -> tuple[float, float, str]:
         return ACCEL_SYS_SIGMA_WIDE_G, ACCEL_MISALIGN_SIGMA_WIDE_G, (
             WIDE_SOURCE if sensor is None else f"wide: the {sensor.name}'s description gives none")
     return float(sys_g), float(mis_g), f"{sensor.name} datasheet-sized"
+# what the reference calibration found when the field changed and neither part of the session
+# calibrates the magnetometer (every track gravity only): its note and the fit's refusal say it so
+NO_ONE_FIELD = "the field changed and no one field holds enough tracks to calibrate the magnetometer"
 MIN_FIELD_GAUSS = 0.05  # below this the magnetometer is taken as absent (the Earth's field is 0.25-0.65 gauss)
 # distinct rest orientations needed to calibrate the accelerometer's scale (6 parameters with the
 # bias) and its symmetric misalignment too (9); fewer: the bias only (a paper-style session has 4)
 ACCEL_SCALE_MIN_POSES = 6
 ACCEL_FULL_MIN_POSES = 9
+
+
+def first_names(names, most: int = 4) -> str:
+    """The first ``most`` of ``names`` (an iterable: a dict's keys), and how many more."""
+    k = list(names)
+    return ", ".join(k[:most]) + (f" and {len(k) - most} more" if len(k) > most else "")
 
 
 # --- the model -------------------------------------------------------------------------------------
@@ -319,6 +328,10 @@ class FitData:
     bias_instability_source: str = ""
     accel_allowance_source: str = ""  # where accel_sys_sigma_g comes from (a device fact, measured, given)
     sensor: object = None  # the batch's SensorModel (None: an imported recording's other IMU)
+    # the tracks whose rests are not in the session's one field (name -> why), gravity only
+    # (:attr:`benchtool.fit.prepare.ReferenceCalibration.mag_disturbed`); all of them, with no
+    # ``mag_cal``, when no one field holds enough tracks to calibrate the magnetometer
+    mag_disturbed: dict = field(default_factory=dict)
 
     @property
     def used_tracks(self) -> list:
@@ -384,6 +397,7 @@ class FitData:
         fd.accel_allowance_source = refs.allowance_source
         fd.accel_cal = refs.accel_cal
         fd.mag_cal = refs.mag_cal
+        fd.mag_disturbed = dict(refs.mag_disturbed)
         fd.n_poses = refs.n_poses
         return fd
 

@@ -30,7 +30,7 @@ from ..batch import SampleBatch
 from ..segment import Segments
 from .. import sensors
 from . import reference as refcal
-from .common import (ACCEL_SCALE_MIN_POSES, MIN_FIELD_GAUSS, FitData, accel_allowance,
+from .common import (ACCEL_SCALE_MIN_POSES, MIN_FIELD_GAUSS, NO_ONE_FIELD, FitData, accel_allowance, first_names,
                      NoiseStats, RestData, StaticData, TrackData, _std, measured_bias_instability_dps, noise_density,
                      rotations)
 
@@ -216,8 +216,7 @@ def calibrate_references(x: SessionArrays, means: RestMeans, *, calibrate_mag: b
         if rc.mag_cal is None:  # the one field's tracks alone do not calibrate the magnetometer
             rc.mag_disturbed = {k: "the field changed during the session and the magnetometer is not calibrated"
                                 for k in names}
-            rc.notes.append("the field changed and no one field holds enough tracks to calibrate the magnetometer "
-                            "(a magnet near the bench?): every track gravity only")
+            rc.notes.append(f"{NO_ONE_FIELD} (a magnet near the bench?): every track gravity only")
             return rc
         found, in_field, fld = _field_check(x, means, rc, **tol)
         if all(k in left for k in found):
@@ -239,7 +238,7 @@ def _field_note(x: SessionArrays, means: RestMeans, left: dict, disturbed: dict,
     sgn = -1.0 if len(flips) == 1 and m[-1] else 1.0  # changed once: after minus before, else off minus on
     by = (f"|B| {sgn * (np.median(B[out]) - B0) * 1e3:+.0f} mgauss, dip {sgn * (np.median(D[out]) - D0):+.1f}°"
           if out.any() else "its rests disagree")
-    go = f"{_names(disturbed)} gravity only"
+    go = f"{first_names(disturbed)} gravity only"
     if len(flips) == 1:  # changed once, and stayed
         at = means.items[order[flips[0]]][0]
         side = "after" if m[-1] else "before"
@@ -247,12 +246,6 @@ def _field_note(x: SessionArrays, means: RestMeans, left: dict, disturbed: dict,
                 f"calibrated on the {n_in} tracks {side} it; {go}")
     return (f"the field differed at some rests ({by}: a magnet near the bench for a while?): {go}; "
             f"magnetometer calibrated on the other {n_in} tracks")
-
-
-def _names(d, most: int = 4) -> str:
-    """The first names of ``d``, and how many more."""
-    k = list(d)
-    return ", ".join(k[:most]) + (f" and {len(k) - most} more" if len(k) > most else "")
 
 
 def _references(x: SessionArrays, means: RestMeans, left_out: dict, in_field, *, calibrate_mag: bool,

@@ -56,8 +56,8 @@ import numpy as np
 from .. import BenchtoolError
 from .. import so3
 from .. import sensors
-from .common import (KCOLS, PARAM_NAMES, WIDE_SOURCE, FitData, FitResult, g_sensitivity_excitation, pack, rotations,
-                     sigmas_from_cov, theta_to_k, track_results, unpack)
+from .common import (KCOLS, NO_ONE_FIELD, PARAM_NAMES, WIDE_SOURCE, FitData, FitResult, first_names,
+                     g_sensitivity_excitation, pack, rotations, sigmas_from_cov, theta_to_k, track_results, unpack)
 
 RAD = math.pi / 180.0
 
@@ -440,12 +440,13 @@ def _require_equations(data: FitData, min_tracks: int) -> None:
     n_eq = sum(2 if t.gravity_only else 3 for t in used)
     if len(used) < min_tracks or n_eq < 9:
         why = [f"{t.name}: {t.reason}" for t in data.tracks if not t.used]
-        ngo = sum(1 for t in used if t.gravity_only)
-        field = next((n for n in data.notes if n.startswith(("the field changed", "the field differed"))), None)
-        if ngo and field:  # what the magnet did, in the words of the reference calibration's note
-            why.append(f"{ngo} gravity-only: {field.split(' (')[0]} (a magnet near the bench?)")
-        elif ngo:
-            why.append(f"{ngo} gravity-only (magnetic disturbance or no magnetometer)")
+        go = [t.name for t in used if t.gravity_only]
+        moved = [k for k in go if k in data.mag_disturbed]  # their rests not in the session's one field
+        if moved:
+            what = NO_ONE_FIELD if data.mag_cal is None else f"the field changed at the rests of {first_names(moved)}"
+            why.append(f"{len(moved)} gravity-only: {what} (a magnet near the bench? move it away and redo them)")
+        if len(go) > len(moved):
+            why.append(f"{len(go) - len(moved)} gravity-only (magnetic disturbance or no magnetometer)")
         raise BenchtoolError(
             f"the 3d fit needs at least {max(min_tracks, 3)} usable tracks (each full-attitude track gives 3 "
             f"equations, a gravity-only one 2; the 9 scale and cross-coupling parameters need 9); got "
