@@ -2,9 +2,10 @@
 the same module, in the same run, on the same captures.
 
 The baseline is ``benchtool/fit/thermal.py`` as committed at ``--baseline`` (default: the commit
-before the wander's block covariances and their eigendecompositions were shared by one fit's
-noise models, lag, orders and band, :class:`benchtool.fit.thermal.BlockCov`), loaded from git as
-a module beside the current one. Captures (simulated, decoded once): the ``warmup`` variant's bare
+before the still blocks' statistics were computed once per channel, the fitted quantity reusing
+the gyro's or the accelerometer's, and the wander's block covariances and their
+eigendecompositions were shared by one fit's noise models, lag, orders and band,
+:class:`benchtool.fit.thermal.BlockCov`), loaded from git as a module beside the current one. Captures (simulated, decoded once): the ``warmup`` variant's bare
 dump (as test_variants replays it), a 15 -> 34 °C warm-up and a 15 -> 45 -> 30 °C heater sweep;
 each fitted for the gyro and the accelerometer by both, alternately, ``--runs`` times. It prints
 the CPU time (process_time) per fit, median, of each and the ratio baseline / current, and whether
@@ -37,7 +38,7 @@ from benchtool.protocol import decode_bytes  # noqa: E402
 from benchtool.sources.simulated import simulate_variant  # noqa: E402
 from benchtool.sources.thermal_sessions import simulate_sweep  # noqa: E402
 
-DEFAULT_BASELINE = "f6c231e"  # thermal.py before BlockCov
+DEFAULT_BASELINE = "f6c231e"  # thermal.py before BlockCov and the shared block statistics
 
 
 def load_baseline(rev: str):

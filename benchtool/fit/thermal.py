@@ -74,10 +74,14 @@ class StillBlocks:
     run: np.ndarray  # (m,) index of the still run the block belongs to (same orientation)
 
 
-def _block_stats(t, x, bsz):
+def _block_stats(x, bsz):
+    """(mean, variance with ddof 1) of each block of ``bsz`` rows of ``x``: the one block sum serves
+    both (the arithmetic of ``mean`` and ``var``, one pass fewer)."""
     nb = len(x) // bsz
     xb = x[: nb * bsz].reshape(nb, bsz, -1)
-    return xb.mean(axis=1), xb.var(axis=1, ddof=1)
+    mean = xb.sum(axis=1, keepdims=True) / bsz
+    d = xb - mean
+    return mean[:, 0], (d * d).sum(axis=1) / (bsz - 1)
 
 
 def still_blocks(t_s: np.ndarray, gyro: np.ndarray, accel: np.ndarray, temp_c: np.ndarray, *,
@@ -95,9 +99,9 @@ def still_blocks(t_s: np.ndarray, gyro: np.ndarray, accel: np.ndarray, temp_c: n
         raise BenchtoolError(f"only {n} samples: too short for a thermal fit")
     q = gyro if quantity is None else quantity
     ok_T = np.isfinite(temp_c)
-    gm, gv = _block_stats(t_s, gyro, bsz)
-    am, av = _block_stats(t_s, accel, bsz)
-    qm, qv = _block_stats(t_s, q, bsz)
+    gm, gv = _block_stats(gyro, bsz)
+    am, av = _block_stats(accel, bsz)
+    qm, qv = (gm, gv) if q is gyro else (am, av) if q is accel else _block_stats(q, bsz)
     tm = t_s[: nb * bsz].reshape(nb, bsz).mean(axis=1)
     Tm = np.where(ok_T, temp_c, np.nan)[: nb * bsz].reshape(nb, bsz)
     Tmean = Tm.mean(axis=1)
