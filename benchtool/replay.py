@@ -46,23 +46,36 @@ class Analysis:
 PRIORS = ("auto", "alignment", "datasheet", "wide", "none")
 
 
+def check_prior(prior: str, has_datasheet: bool = True) -> str:
+    """``--prior`` for a recording whose sensor model's datasheet figures are known
+    (``has_datasheet``) or not (an imported recording: another IMU): one of :data:`PRIORS`, else
+    refused; "alignment" and "datasheet" name the model's datasheet figures, so for another IMU
+    they are refused too (one line, before any work), never the ADIS16405's figures instead."""
+    if prior not in PRIORS:
+        raise BenchtoolError(f"unknown prior {prior!r} ({', '.join(PRIORS)})")
+    if prior in ("alignment", "datasheet") and not has_datasheet:
+        raise BenchtoolError(f"--prior {prior}: this recording (imported IMU) has no datasheet figures; "
+                             f"use --prior wide")
+    return prior
+
+
 def prior_for(batch, prior: str = "auto") -> dict:
     """The 3d fit's prior keywords: "alignment" (the default for the ADIS16405: 2 % scale, 0.0101
     cross: the gyro relative to the accelerometer frame, both triads' axis-to-frame alignment; what
     the fitted cross-coupling is), "datasheet" (2 % scale, 0.001 cross: the gyro's own axis-to-axis
-    figure only, narrower than what is fitted; earlier profiles' default), "wide" (10 % and 0.1,
-    for other IMUs), "none"; "auto": wide for an imported recording (a batch of physical arrays),
-    else the alignment prior."""
-    if prior == "auto":
-        prior = "wide" if getattr(batch, "is_physical", False) else "alignment"
-    if prior in ("alignment", "datasheet"):  # the batch's sensor's figures (the ADIS16405's when it names none)
-        scale, cross = threed.sensor_priors(getattr(batch, "sensor", None))[prior]
+    figure only, narrower than what is fitted; earlier profiles' default), both from the batch's
+    sensor model; "wide" (10 % and 0.1, for other IMUs), "none"; "auto": wide for an imported
+    recording (no sensor model: :func:`check_prior` refuses the two named ones there), else the
+    alignment prior."""
+    sensor = getattr(batch, "sensor", None)
+    if check_prior(prior, sensor is not None) == "auto":
+        prior = "wide" if sensor is None else "alignment"
+    if prior in ("alignment", "datasheet"):
+        scale, cross = threed.sensor_priors(sensor)[prior]
         return {"prior_scale_sigma": scale, "prior_cross_sigma": cross}
     if prior == "wide":
         return {"prior_scale_sigma": threed.PRIOR_WIDE_SCALE_SIGMA, "prior_cross_sigma": threed.PRIOR_WIDE_CROSS_SIGMA}
-    if prior == "none":
-        return {"prior_scale_sigma": None, "prior_cross_sigma": None}
-    raise BenchtoolError(f"unknown prior {prior!r} ({', '.join(PRIORS)})")
+    return {"prior_scale_sigma": None, "prior_cross_sigma": None}
 
 
 def _nonnegative_option(v: float | None, flag: str, what: str) -> float | None:
@@ -104,6 +117,13 @@ def analyse(batch: SampleBatch, steps: list | None = None, *, method: str = "3d"
         raise BenchtoolError(f"unknown fit method {method!r} (choose from {', '.join(METHODS)})")
     bias_instability_dps = check_bias_instability(bias_instability_dps)
     accel_allowance_g = check_accel_allowance(accel_allowance_g)
+    kw = {"min_tracks": min_tracks}
+    if method == "3d":
+        kw.update(prior_for(batch, prior))  # before any work: a prior the recording has no figures for
+        if g_sensitivity:
+            kw["g_sensitivity"] = True
+    elif g_sensitivity:
+        raise BenchtoolError("the g-sensitivity is fitted by the 3d method only")
     if len(batch) < 100:
         raise BenchtoolError(f"only {len(batch)} samples: too short for a calibration")
     t0 = time.perf_counter()
@@ -116,13 +136,6 @@ def analyse(batch: SampleBatch, steps: list | None = None, *, method: str = "3d"
     data = FitData.from_batch(batch, seg, accel_model=accel_model, bias_instability_dps=bias_instability_dps,
                               accel_sys_sigma_g=accel_allowance_g)
     t2 = time.perf_counter()
-    kw = {"min_tracks": min_tracks}
-    if method == "3d":
-        kw.update(prior_for(batch, prior))
-        if g_sensitivity:
-            kw["g_sensitivity"] = True
-    elif g_sensitivity:
-        raise BenchtoolError("the g-sensitivity is fitted by the 3d method only")
     result = METHODS[method].fit(data, **kw)
     warnings = list(seg.warnings)
     return Analysis(method, seg, data, result, steps, warnings, t1 - t0, t2 - t1)
@@ -398,6 +411,8 @@ def replay_capture(path, *, serial: str | None = None, method: str = "3d", profi
     check_bias_instability(bias_instability_dps)  # before the capture is read
     check_accel_allowance(accel_allowance_g)
     cap = open_capture(path)
+    if method == "3d":
+        check_prior(prior, not cap.is_imported)  # before the samples are read
     t0 = time.perf_counter()
     trimmed = _decode_for_fit(cap)
     if trimmed is not None:

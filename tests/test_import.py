@@ -12,6 +12,7 @@ from __future__ import annotations
 import gzip
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -454,6 +455,33 @@ def test_adis16405_capture_keeps_its_datasheet_figure_and_says_so(tmp_path, caps
     assert f["bias_instability_dps"] == 0.007 and f["bias_instability_source"] == "ADIS16405 datasheet"
     assert "in-run bias instability 0.007 °/s (ADIS16405 datasheet)" in o
     assert not any("wide" in n or "imported" in n for n in f["notes"]), f["notes"]
+    # its named priors stay its datasheet's (the gyro's axis-to-axis cross-coupling, 0.001)
+    rc, o, err = run(["replay", str(tmp_path / "native"), "--no-save", "--prior", "datasheet"], capsys)
+    assert rc == 0, err
+    assert "prior: datasheet (scale ±0.02, cross ±0.001 1σ; the ADIS16405 gyro's axis-to-axis" in o, o
+
+
+@pytest.mark.parametrize("prior", ["datasheet", "alignment"])
+def test_a_named_prior_on_an_imported_recording_is_refused_at_the_start(tmp_path, capsys, prior):
+    """``--prior datasheet`` and ``--prior alignment`` are a sensor model's datasheet figures; an
+    imported recording (another IMU) has none: replay, report and the library's analyse refuse
+    them in one line (exit 2) before the samples are read: the 50-sample recording here is too
+    short for a calibration, and the refusal is still the prior's (before: the ADIS16405's
+    figures were taken for this IMU)."""
+    from benchtool import BenchtoolError
+    from benchtool.replay import analyse
+
+    cap = tmp_path / "cap"
+    rc, _, err = run(["import", str(_ok_csv(tmp_path)), "--out", str(cap), "--serial", "X-1"], capsys)
+    assert rc == 0, err
+    said = f"--prior {prior}: this recording (imported IMU) has no datasheet figures; use --prior wide"
+    for cmd in ("replay", "report"):
+        rc, out, err = run([cmd, str(cap), "--prior", prior, "--profiles", str(tmp_path / "p")], capsys)
+        lines = [ln for ln in err.splitlines() if ln.strip()]
+        assert rc == 2 and len(lines) == 1 and lines[0].endswith(said), (cmd, rc, out, err)
+    assert not (tmp_path / "p").exists() and not (cap / "report").exists()
+    with pytest.raises(BenchtoolError, match=rf"^{re.escape(said)}$"):
+        analyse(open_capture(cap).decoded.batch, prior=prior)
 
 
 def test_device_facts_of_the_fit_come_from_the_sensor_model():

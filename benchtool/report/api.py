@@ -69,6 +69,10 @@ def make_report(capture_path, *, method: str = "3d", profiles_dir=None, analysis
         raise BenchtoolError(f"unknown fit method {method!r} (choose from {', '.join(METHODS)})")
     t0 = time.perf_counter()
     cap = capture if capture is not None else open_capture(capture_path)
+    if analysis is None and method == "3d":
+        from ..replay import check_prior
+
+        check_prior((fit_options or {}).get("prior", "auto"), not cap.is_imported)  # before the samples are read
     S = _Session(cap, method, profiles_dir, analysis, fit_options)
     t1 = time.perf_counter()
     figs = _figures(S) if figures else []
