@@ -722,7 +722,8 @@ def write_imported(path: str | os.PathLike, arrays: dict, meta: dict, events: li
 
 def steps_from_events(events: list[dict]) -> list[dict]:
     """Pair step_start/step_end events: [{step, kind, start, end, outcome}] (sample indices; also
-    under the names start_sample/end_sample). A step the session never ended has end None."""
+    under the names start_sample/end_sample; and ``gravity_only``, ``kept_by`` of a track the
+    session kept gravity-only). A step the session never ended has end None."""
     steps, open_ = [], {}
     for ev in events:
         kind = ev.get("event")
@@ -738,6 +739,9 @@ def steps_from_events(events: list[dict]) -> list[dict]:
                 steps.append(rec)
             rec["end"] = ev.get("sample")
             rec["outcome"] = ev.get("outcome")
+            for k in ("gravity_only", "kept_by"):  # a track kept gravity-only at a magnetic disturbance
+                if k in ev:
+                    rec[k] = ev[k]
     for rec in steps:
         rec["start_sample"], rec["end_sample"] = rec["start"], rec["end"]
     return steps

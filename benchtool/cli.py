@@ -46,7 +46,8 @@ def _add_fit_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--prior", choices=["auto", "alignment", "datasheet", "wide", "none"], default="auto",
                    help="prior on scale and cross-coupling (default auto: alignment for the ADIS16405, wide for imported data; "
                         "alignment: scale 2 %%, cross 0.0101 from both triads' axis-to-frame alignment, what the fit estimates; "
-                        "datasheet: cross 0.001, the gyro's axis-to-axis figure only, the narrow prior of earlier profiles)")
+                        "datasheet: cross 0.001, the gyro's axis-to-axis figure only, the narrow prior of earlier profiles; "
+                        "both are the sensor model's figures: refused for imported data, which has none)")
     p.add_argument("--bias-instability", type=float, default=None, metavar="DPS",
                    help="the gyro's in-run bias instability in °/s, added to the bias sigma (default: the ADIS16405 "
                         "datasheet's 0.007 for its captures; an imported IMU's own, measured from its static capture; "

@@ -62,6 +62,9 @@ class TrackSegment:
     span: slice | None = None  # the whole track step (or triple) in the batch
     reason: str | None = None  # set when the track cannot be used (no rest at start/end)
     notes: list = field(default_factory=list)
+    # who kept the track gravity-only in the session, at a magnetic disturbance (its step's
+    # ``gravity_only``, :func:`kept_gravity_only_by`): the fit takes it so, whatever its own check
+    kept_gravity_only: str | None = None
 
     @property
     def usable(self) -> bool:
@@ -71,7 +74,7 @@ class TrackSegment:
         s = lambda x: None if x is None else [int(x.start), int(x.stop)]  # noqa: E731
         return {"name": self.name, "rest_before": s(self.rest_before), "motion": s(self.motion),
                 "rest_after": s(self.rest_after), "span": s(self.span), "reason": self.reason,
-                "notes": list(self.notes)}
+                "notes": list(self.notes), "kept_gravity_only": self.kept_gravity_only}
 
 
 @dataclass
@@ -122,7 +125,7 @@ class Segments:
         out = copy.copy(self)
         out.static = mv(self.static)
         out.tracks = [TrackSegment(t.name, mv(t.rest_before), mv(t.motion), mv(t.rest_after), mv(t.span), t.reason,
-                                   list(t.notes)) for t in self.tracks]
+                                   list(t.notes), t.kept_gravity_only) for t in self.tracks]
         out.extra_rests = [(n, mv(sl)) for n, sl in self.extra_rests]
         return out
 
@@ -622,6 +625,7 @@ def _tracks_from_steps(det: RestDetector, steps: list, n: int, noise, min_rest_s
         sl = _step_slice(st, n)
         if sl.stop <= sl.start:
             continue
+        n0 = len(tracks)
         if kind == "poses" or (kind == "track" and split_tracks):
             rs = det.rests(sl, noise=noise, min_rest_s=min_rest_s)
             all_rests += rs
@@ -639,7 +643,29 @@ def _tracks_from_steps(det: RestDetector, steps: list, n: int, noise, min_rest_s
             all_rests += rs
             if rs:
                 extra.append((str(st.get("step", kind)), max(rs, key=lambda r: r.stop - r.start)))
+        for t in tracks[n0:]:
+            t.kept_gravity_only = kept_gravity_only_by(st)
     return tracks, extra, all_rests
+
+
+def kept_gravity_only_by(step: dict) -> str | None:
+    """Who kept a track step gravity-only in the session at a magnetic disturbance (its
+    ``step_end``'s ``gravity_only`` and ``kept_by``): "the operator", "the --auto session" (nobody
+    to move the magnet), "the session" (a capture that does not say); None: nobody."""
+    if not step.get("gravity_only"):
+        return None
+    return {"operator": "the operator", "auto": "the --auto session"}.get(step.get("kept_by"), "the session")
+
+
+def _kept_gravity_only_notes(tracks: list) -> list:
+    """One note per chooser: the tracks kept gravity-only in the session, gravity only in the fit."""
+    by: dict = {}
+    for t in tracks:
+        if t.kept_gravity_only:
+            by.setdefault(t.kept_gravity_only, []).append(t.name)
+    return [f"{', '.join(names)} kept gravity-only by {who} at a magnetic disturbance: gravity only in the fit "
+            f"and out of the magnetometer's self-calibration, whatever its own field check says"
+            for who, names in by.items()]
 
 
 def _used_temperature_c(det: RestDetector, static: slice | None, tracks: list) -> float:
@@ -702,6 +728,7 @@ def from_steps(batch: SampleBatch, steps: list[dict], target_temp_c: float = TAR
     det = RestDetector(batch, window_s, fs, span)
     static, noise = _static_from_steps(det, steps, statics, settled, n, min_rest_s, fs, notes, warnings)
     tracks, extra, all_rests = _tracks_from_steps(det, steps, n, noise, min_rest_s, fs, split_tracks)
+    notes += _kept_gravity_only_notes(tracks)
     if extend_rests and tracks:
         static = _grow_rests(det, span, static, tracks, noise, min_rest_s, fs, grow_static=settled is not None)
     if static is not None:  # a still step the grown static capture took in serves once

@@ -546,6 +546,27 @@ def test_a_magnet_that_leaves_no_one_field_says_so(tmp_path):
     assert "\n" not in str(e.value)
 
 
+def test_a_track_the_session_kept_gravity_only_is_gravity_only_in_the_fit():
+    """The operator kept track 2 gravity-only at a magnetic disturbance (its step says so, as its
+    ``step_end`` event does): the fit takes it so, and leaves it out of the magnetometer's
+    self-calibration, although its own field check finds nothing (no magnet here); its flag and
+    the notes (so the profile's) say whose choice it was. The same steps without the choice: four
+    full-attitude tracks (before: the choice was not read)."""
+    ses, b = _magnet_session(2, 4)
+    steps = [dict(s, gravity_only=True, kept_by="operator") if s["step"] == "track2" else s for s in ses.steps]
+    plain = FitData.from_batch(b, segment.from_steps(b, ses.steps))
+    assert not [t.name for t in plain.tracks if t.gravity_only]
+    data = FitData.from_batch(b, segment.from_steps(b, steps))
+    assert [t.name for t in data.tracks if t.gravity_only] == ["track2"]
+    assert "magnetic disturbance: kept gravity-only by the operator in the session (the fit's own check found " \
+           "none)" in data.tracks[1].flags, data.tracks[1].flags
+    res = threed.fit(data)
+    assert [t.name for t in res.tracks if t.gravity_only] == ["track2"]
+    assert "track2 kept gravity-only by the operator at a magnetic disturbance: gravity only in the fit and out " \
+           "of the magnetometer's self-calibration, whatever its own field check says" in res.notes, res.notes
+    assert data.calibration["mag_calibration"]["tracks_left_out"] == ["track2"]
+
+
 def test_the_refusal_reads_the_disturbed_tracks_not_the_notes():
     """Three tracks, a magnet left near the bench from track 2's motion on (the session's steps):
     tracks 2 and 3 go gravity only, 7 of the 9 equations, and the refusal names them and the magnet

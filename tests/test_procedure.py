@@ -524,12 +524,25 @@ def test_magnet_during_a_track_asks_keep_or_redo_and_says_the_cost(tmp_path):
     assert eng.step("tracks").status == "done"
     assert len(eng.accepted_tracks) == 2
     assert eng.latest.track_reports[-1]["gravity_only"] is True
+    # the choice goes with the track to the session's fit, and into the capture for replay
+    assert eng.accepted_tracks[-1]["gravity_only"] is True and eng.accepted_tracks[-1]["kept_by"] == "operator"
     eng.handle_command("abort")
     cw.close()
     ev = events_of(tmp_path / "cap")
     t2 = [e for e in ev if e["event"] == "step_end" and e["step"] == "track2"]
     assert t2[-1]["outcome"] == "pass" and t2[-1]["gravity_only"] is True and "magnetic" in t2[-1]
+    assert t2[-1]["kept_by"] == "operator"
     assert any(e["event"] == "input" and e.get("action") == "keep_gravity_only" for e in ev)
+    from benchtool.procedure import analysis as an
+    from benchtool.replay import usable_steps
+
+    dc = open_capture(tmp_path / "cap").decoded
+    steps = usable_steps(steps_from_events(ev), dc.stats.frames)
+    assert [s.get("kept_by") for s in steps if s["kind"] == "track"] == [None, "operator"]
+    _, fd = an.fit_data(dc.batch, steps, proc.warmup.target_temp_c)
+    assert [t.name for t in fd.tracks if t.gravity_only] == ["track2"]
+    assert any(f.startswith("magnetic disturbance: kept gravity-only by the operator") for f in fd.tracks[1].flags)
+    assert any(n.startswith("track2 kept gravity-only by the operator") for n in fd.notes), fd.notes
 
 
 REAL_WARMUP = {"stability_window_s": 20.0, "limits": {

@@ -177,11 +177,15 @@ def calibrate_references(x: SessionArrays, means: RestMeans, *, calibrate_mag: b
     out of it and the calibration redone without them; those tracks go gravity only
     (``mag_disturbed``), their rests' dip leaves the accelerometer's calibration, and a note says
     where the field changed and what was done. When the tracks of the one field alone do not
-    calibrate the magnetometer, every track is gravity only, and the note says so."""
+    calibrate the magnetometer, every track is gravity only, and the note says so. A track the
+    session kept gravity-only (:attr:`benchtool.segment.TrackSegment.kept_gravity_only`) is never
+    in the magnetometer's calibration."""
     kw = dict(calibrate_mag=calibrate_mag, calibrate_accel=calibrate_accel, accel_model=accel_model,
               accel_sys_sigma_g=accel_sys_sigma_g, mag_dip_tol_deg=mag_dip_tol_deg)
     tol = dict(rel_tol=mag_rel_tol, dip_tol_deg=mag_dip_tol_deg)
-    rc = _references(x, means, {}, None, **kw)
+    # the tracks the session kept gravity-only (a magnetic disturbance seen there): never in the ellipsoid
+    kept = {ts.name: f"kept gravity-only by {ts.kept_gravity_only}" for ts in x.segments.tracks if ts.kept_gravity_only}
+    rc = _references(x, means, kept, None, **kw)
     if rc.mag_cal is None:
         return rc
     found, in_field, fld = _field_check(x, means, rc, **tol)
@@ -199,7 +203,7 @@ def calibrate_references(x: SessionArrays, means: RestMeans, *, calibrate_mag: b
     for c in cands:  # the magnetometer refitted alone (the accelerometer's calibration holds: the
         # field's dip cannot bend it, :func:`benchtool.fit.reference.accel_bias_from_rests`)
         r = ReferenceCalibration(rc.accel_g, means.mag_gauss, rc.accel_sys_sigma_g, rc.n_poses)
-        _calibrate_mag(r, x, means, dict.fromkeys(c, ""), sigmas=False)
+        _calibrate_mag(r, x, means, dict.fromkeys(c, "") | kept, sigmas=False)
         if r.mag_cal is None:
             continue
         if rc.accel_cal is not None:
@@ -211,7 +215,7 @@ def calibrate_references(x: SessionArrays, means: RestMeans, *, calibrate_mag: b
     _, found, in_field = best
     left: dict = {}
     for _ in range(4):
-        left = {k: why for k, (why, _) in found.items()}
+        left = {k: why for k, (why, _) in found.items()} | kept
         rc = _references(x, means, left, in_field, **kw)
         if rc.mag_cal is None:  # the one field's tracks alone do not calibrate the magnetometer
             rc.mag_disturbed = {k: "the field changed during the session and the magnetometer is not calibrated"
@@ -452,7 +456,8 @@ def track_data(x: SessionArrays, rest_of: dict, *, gyro_range_dps: float, have_m
     before to the first of the rest after), its pre-integration, the reference rotation and its
     covariance between the rests' attitudes, the track checks (:func:`track_checks`) and the
     magnetic consistency of its rests (else gravity only; so too a track in ``mag_disturbed``,
-    :attr:`ReferenceCalibration.mag_disturbed`: its rests are not in the session's one field)."""
+    :attr:`ReferenceCalibration.mag_disturbed`: its rests are not in the session's one field, and a
+    track the session kept gravity-only, :attr:`benchtool.segment.TrackSegment.kept_gravity_only`)."""
     t, g, off = x.t_s, x.gyro_dps, x.offset
     blk = int(min(64, max(1, round(0.02 * x.fs))))
     tracks: list[TrackData] = []
@@ -476,7 +481,11 @@ def track_data(x: SessionArrays, rest_of: dict, *, gyro_range_dps: float, have_m
                                            dip_tol_deg=mag_dip_tol_deg) if have_mag else "no magnetometer"
             if why is None and mag_disturbed and ts.name in mag_disturbed:
                 why = mag_disturbed[ts.name]
-            if why is not None:
+            if ts.kept_gravity_only:  # the session's choice stands, whatever the check above says
+                gravity_only = True
+                flags.append(f"magnetic disturbance: kept gravity-only by {ts.kept_gravity_only} in the session"
+                             + (f" (the fit's own check: {why})" if why else " (the fit's own check found none)"))
+            elif why is not None:
                 gravity_only = True
                 flags.append(f"magnetic disturbance ({why}): gravity only" if have_mag else "no magnetometer: gravity only")
         tracks.append(TrackData(ts.name, not reason, reason, flags, gravity_only, tw, gw, rb, ra, tdur, dR,

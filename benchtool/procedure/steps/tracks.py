@@ -325,7 +325,8 @@ class TracksStep(Step):
         fields.update(magnetic=magnetic, cost=cost)
         if e.auto:  # nobody to move the magnet away: keep the track as gravity-only, say what it costs
             e.warn(f"track {self.k}: magnetic disturbance ({magnetic}); kept gravity-only: {cost}")
-            self._accept(track, chk, end_idx, dict(fields, gravity_only=True), note=" Kept gravity-only.")
+            self._accept(track, chk, end_idx, dict(fields, gravity_only=True, kept_by="auto"),
+                         note=" Kept gravity-only.")
             return
         self._mag_pending = (track, chk, end_idx, dict(fields))
         self.reports.append({"name": name, "track": self.k, "attempt": self.attempt, "accepted": False,
@@ -389,6 +390,8 @@ class TracksStep(Step):
                              "reason": "", "rotation_deg": chk.rotation_deg, "peak_dps": chk.peak_dps,
                              "hand": self.win.get("hand"), "gravity_only": bool(fields.get("gravity_only")),
                              "note": chk.pose_note})
+        if fields.get("gravity_only"):  # the choice goes with the track to the fit (as in its step_end)
+            track.update(gravity_only=True, kept_by=fields.get("kept_by"))
         e.accepted_tracks.append(track)
         if chk.end_accel_g is not None:
             self.poses.append((f"track {self.k} ended", chk.end_accel_g))
@@ -417,7 +420,8 @@ class TracksStep(Step):
         if self.reports and not self.reports[-1]["accepted"]:
             self.reports.pop()
         self.e.event("input", action="keep_gravity_only", step=track["step"])
-        self._accept(track, chk, end_idx, dict(fields, gravity_only=True), note=" Kept gravity-only.")
+        self._accept(track, chk, end_idx, dict(fields, gravity_only=True, kept_by="operator"),
+                     note=" Kept gravity-only.")
 
     def _advise(self) -> None:
         e = self.e
