@@ -492,6 +492,7 @@ def test_a_magnet_during_one_track_stays_out_of_the_magnetometer_calibration():
     d0 = FitData.from_batch(b0, segment.from_steps(b0, ses0.steps))
     d1 = FitData.from_batch(b1, segment.from_steps(b1, ses1.steps))
     assert [t.name for t in d1.tracks if t.gravity_only] == ["track2"]
+    assert [t.name for t in d1.tracks if t.magnetic] == ["track2"] and "|B|" in d1.tracks[1].magnetic
     assert not [t for t in d0.tracks if t.gravity_only]
     dh = np.abs(d1.mag_cal.hard_iron_gauss - d0.mag_cal.hard_iron_gauss)
     assert np.all(dh < 0.15e-3), dh * 1e3
@@ -558,6 +559,8 @@ def test_a_track_the_session_kept_gravity_only_is_gravity_only_in_the_fit():
     assert not [t.name for t in plain.tracks if t.gravity_only]
     data = FitData.from_batch(b, segment.from_steps(b, steps))
     assert [t.name for t in data.tracks if t.gravity_only] == ["track2"]
+    assert data.tracks[1].magnetic == "kept gravity-only by the operator in the session"
+    assert not [t for t in plain.tracks if t.magnetic]
     assert "magnetic disturbance: kept gravity-only by the operator in the session (the fit's own check found " \
            "none)" in data.tracks[1].flags, data.tracks[1].flags
     res = threed.fit(data)

@@ -287,6 +287,7 @@ class TrackData:
     n_dropped: int = 0
     _pre: so3.Preintegrated | None = field(default=None, repr=False)
     accel_g: np.ndarray | None = field(default=None, repr=False)  # the window's raw accelerometer samples
+    magnetic: str | None = None  # why its rests' field is not trusted (a disturbance; None: no magnetometer or none)
 
     def specific_force_blocks(self, block: int, accel_cal=None) -> np.ndarray:
         """Per pre-integration block the time integral of the specific force (g s), (nb, 3): the

@@ -468,6 +468,7 @@ def track_data(x: SessionArrays, rest_of: dict, *, gyro_range_dps: float, have_m
         reason, nsat, ndrop = track_checks(x, ts, rb, ra, gyro_range_dps=gyro_range_dps, g_tol=g_tol)
         tw = gw = dR = cov = pre = None
         gravity_only = False
+        magnetic = None
         rot = float("nan")
         tdur = float("nan")
         if rb is not None and ra is not None:
@@ -481,15 +482,18 @@ def track_data(x: SessionArrays, rest_of: dict, *, gyro_range_dps: float, have_m
                                            dip_tol_deg=mag_dip_tol_deg) if have_mag else "no magnetometer"
             if why is None and mag_disturbed and ts.name in mag_disturbed:
                 why = mag_disturbed[ts.name]
+            if have_mag:
+                magnetic = why
             if ts.kept_gravity_only:  # the session's choice stands, whatever the check above says
                 gravity_only = True
-                flags.append(f"magnetic disturbance: kept gravity-only by {ts.kept_gravity_only} in the session"
+                magnetic = f"kept gravity-only by {ts.kept_gravity_only} in the session"
+                flags.append(f"magnetic disturbance: {magnetic}"
                              + (f" (the fit's own check: {why})" if why else " (the fit's own check found none)"))
             elif why is not None:
                 gravity_only = True
                 flags.append(f"magnetic disturbance ({why}): gravity only" if have_mag else "no magnetometer: gravity only")
         tracks.append(TrackData(ts.name, not reason, reason, flags, gravity_only, tw, gw, rb, ra, tdur, dR,
-                                cov, rot, nsat, ndrop, pre, x.accel_g[w0:w1] if tw is not None else None))
+                                cov, rot, nsat, ndrop, pre, x.accel_g[w0:w1] if tw is not None else None, magnetic))
     return tracks
 
 

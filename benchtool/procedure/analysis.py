@@ -562,7 +562,7 @@ def fit_shortfall(batch: SampleBatch, steps: list[dict], *, target_temp_c: float
     need_tracks = max(min_tracks, 3)
     if len(used) >= need_tracks and eq >= 9:
         return None
-    why = [f"{t.name} gravity-only" + (": magnetic disturbance" if any(f.startswith("magnetic") for f in t.flags) else "")
+    why = [f"{t.name} gravity-only" + (": magnetic disturbance" if t.magnetic else "")
            for t in used if t.gravity_only]
     why += [f"{t.name} not usable: {t.reason}" for t in fd.tracks if not t.used]
     n = len(used)

@@ -364,9 +364,8 @@ class TracksStep(Step):
             last = max(int(s["end"]) for s in steps)
             _, fd = an.fit_data(e.batch(st["start"], last), steps, self.p.warmup.target_temp_c, st["start"])
             td = next(t for t in fd.tracks if t.name == track["step"])
-            flag = next((f for f in td.flags if f.startswith("magnetic disturbance")), None)
-            if why is None and td.gravity_only and flag and self.n_accepted() >= 1:
-                why = flag.removeprefix("magnetic disturbance (").removesuffix("): gravity only")
+            if why is None and td.gravity_only and td.magnetic and self.n_accepted() >= 1:
+                why = td.magnetic
         except Exception:  # noqa: BLE001  (the track's own check has spoken; this is a refinement)
             fd = None
         if why is None:
