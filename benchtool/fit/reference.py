@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..so3 import _unit, exp_so3
+from ..so3 import _unit, exp_so3, log_so3, right_jacobian, skew
 
 
 # --- self-calibration of the reference sensors from the session itself -----------------------------
@@ -386,6 +386,35 @@ class AccelCalibration:
         if self.mag_rotation is None:
             return np.asarray(m, float)
         return np.asarray(m, float) @ self.mag_rotation.T
+
+    def rest_jacobians(self, accel_cal: np.ndarray, mag_cal: np.ndarray | None = None) -> tuple:
+        """(Da, Dm), each (n, 3, len(names)): how an error of the parameters (their order in
+        :attr:`names`, covariance :attr:`cov`) moves the calibrated accelerometer vectors
+        ``accel_cal`` (n, 3: ``M^-1 (a - bias)``) and field vectors ``mag_cal`` (n, 3, rotated by
+        :attr:`mag_rotation`; zeros when None). The parameters are estimated once for the session
+        from its rests, so their errors move every rest alike: they do not average down with the
+        rests' length or number."""
+        v = np.asarray(accel_cal, float).reshape(-1, 3)
+        n = v.shape[0]
+        Mi = np.linalg.inv(self.M)
+        D = np.zeros((n, 3, len(self.names)))
+        Dm = np.zeros_like(D)
+        col = {nm: j for j, nm in enumerate(self.names)}
+        for ax in range(3):  # d(M^-1 (a - b)) = -M^-1 (db + dM v)
+            D[:, :, col[f"bias_{'xyz'[ax]}"]] = -Mi[:, ax]
+            if f"scale_{'xyz'[ax]}" in col:
+                D[:, :, col[f"scale_{'xyz'[ax]}"]] = -Mi[:, ax][None] * v[:, ax:ax + 1]
+        for i, j in ACCEL_CROSS_IDX:
+            nm = f"cross_{'xyz'[i]}{'xyz'[j]}"
+            if nm in col:  # the symmetric pair M[i, j] = M[j, i]
+                D[:, :, col[nm]] = -(Mi[:, i][None] * v[:, j:j + 1] + Mi[:, j][None] * v[:, i:i + 1])
+        if mag_cal is not None and self.mag_rotation is not None and "mag_rot_x" in col:
+            # exp(p + d) = exp(Jl d) exp(p): the field turns by Jl d, d m = -[m]x Jl d
+            Jl = right_jacobian(log_so3(self.mag_rotation)).T
+            m = np.asarray(mag_cal, float).reshape(-1, 3)
+            k = col["mag_rot_x"]
+            Dm[:, :, k:k + 3] = -np.einsum("nij,jk->nik", skew(m), Jl)
+        return D, Dm
 
     def to_dict(self) -> dict:
         L = lambda x: None if x is None else np.asarray(x, float).tolist()  # noqa: E731

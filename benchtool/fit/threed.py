@@ -164,6 +164,15 @@ class _Problem:
             sm_n[3 * i:3 * i + 3] = r.mag_sigma_mean_gauss
             grp.setdefault(r.orientation, []).append(i)
         cov += (La * sa_n ** 2) @ La.T + (Lm * sm_n ** 2) @ Lm.T
+        ac = data.accel_cal
+        if ac is not None and nr and ac.cov.size and np.all(np.isfinite(ac.cov)):
+            # the accelerometer's calibration (and the field's rotation into its frame), one for the
+            # session: its errors move every rest's vectors together
+            rs = [r for _, r in sorted(rest_ids.values(), key=lambda x: x[0])]
+            Da, Dm = ac.rest_jacobians(np.array([r.accel_mean_g for r in rs]),
+                                       np.array([r.mag_mean_gauss for r in rs]))
+            Lc = La @ Da.reshape(3 * nrest, -1) + Lm @ Dm.reshape(3 * nrest, -1)
+            cov += Lc @ ac.cov @ Lc.T
         sys_a = data.accel_sys_sigma_g
         if sys_a > 0:
             for ids in grp.values():
