@@ -318,6 +318,8 @@ class FitData:
     # where bias_instability_dps comes from: the ADIS16405's datasheet, measured (imported recording), given
     bias_instability_source: str = ""
     accel_allowance_source: str = ""  # where accel_sys_sigma_g comes from (a device fact, measured, given)
+    # of accel_sys_sigma_g, what accel_cal's parameter covariance does not describe (None: all of it)
+    accel_shared_sigma_g: float | None = None
     sensor: object = None  # the batch's SensorModel (None: an imported recording's other IMU)
 
     @property
@@ -381,6 +383,7 @@ class FitData:
         stage.check_rotations(fd, static.gyro_mean_dps, min_rotation_deg)
         fd.calibration = refs.report
         fd.accel_sys_sigma_g = refs.accel_sys_sigma_g
+        fd.accel_shared_sigma_g = refs.accel_shared_sigma_g
         fd.accel_allowance_source = refs.allowance_source
         fd.accel_cal = refs.accel_cal
         fd.mag_cal = refs.mag_cal

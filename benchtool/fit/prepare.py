@@ -156,6 +156,9 @@ class ReferenceCalibration:
     report: dict = field(default_factory=dict)  # FitData.calibration
     notes: list = field(default_factory=list)
     allowance_source: str = ""  # where accel_sys_sigma_g comes from
+    # the part of accel_sys_sigma_g that the calibration's parameter covariance (accel_cal.cov) does
+    # not describe: what the 3d fit shares by orientation beside that covariance; None: all of it
+    accel_shared_sigma_g: float | None = None
     # tracks whose rests are not in the session's one field (name -> why): left out of the
     # magnetometer's calibration, gravity only (:func:`field_changes`)
     mag_disturbed: dict = field(default_factory=dict)
@@ -410,8 +413,12 @@ def _calibrate_accel(rc: ReferenceCalibration, means: RestMeans, calibrate_accel
                 # bias and scale only: the misalignment (the larger part of the allowance)
                 # is still in the references, whatever the |g| scatter says (6 poses for 6
                 # parameters leave it no room to show)
-                rc.accel_sys_sigma_g = ac.sys_sigma_g if ac.level == "full" else max(ac.sys_sigma_g,
-                                                                                     accel_allowance(sensor)[1])
+                least = 0.0 if ac.level == "full" else accel_allowance(sensor)[1]
+                rc.accel_sys_sigma_g = max(ac.sys_sigma_g, least)
+                # the 3d fit propagates the parameters' covariance itself (shared by every rest,
+                # :meth:`benchtool.fit.reference.AccelCalibration.rest_jacobians`): beside it, by
+                # orientation, only what the parameters do not explain
+                rc.accel_shared_sigma_g = max(ac.excess_sigma_g, least)
             what = "bias, scale and misalignment" if ac.level == "full" else "bias and scale (too few poses for the misalignment)"
             rc.notes.append(f"accelerometer {what} from {n_poses} poses ({ac.n_rests} rests): bias "
                             f"{np.round(ac.bias_g * 1e3, 1).tolist()} mg, scale {np.round(ac.scale * 1e6).astype(int).tolist()} ppm; "

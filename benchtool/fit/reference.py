@@ -346,7 +346,8 @@ class AccelCalibration:
     the rotation ``mag_rotation`` that maps the (hard/soft-iron calibrated) field into this frame.
     ``level``: "full" (bias, scale, misalignment: 9 parameters), "scale" (bias and scale: 6) or
     "bias" (3). ``sys_sigma_g``: per-axis allowance for what remains at each rest (the scatter of
-    |a_cal| about 1 g beyond the noise, and the parameters' own uncertainty)."""
+    |a_cal| about 1 g beyond the noise, ``excess_sigma_g``, and the parameters' own uncertainty,
+    :meth:`rest_jacobians` and :attr:`cov` for that one in full)."""
 
     level: str
     bias_g: np.ndarray
@@ -368,6 +369,7 @@ class AccelCalibration:
     ok: bool = True
     reason: str = ""
     notes: list = field(default_factory=list)
+    excess_sigma_g: float = 0.0  # the part of sys_sigma_g beyond the parameters' own uncertainty
 
     @property
     def scale(self) -> np.ndarray:
@@ -677,7 +679,7 @@ def _accel_fit_level(level: str, a, sa, mu, sd, use_mag: bool, iterations: int) 
     excess = math.sqrt(max(0.0, float(np.mean((nv - 1.0) ** 2 - sa ** 2))))
     par = _accel_param_allowance(p, cov, level, k, a, v)
     cal = AccelCalibration(level, b.copy(), M, cov, names, sd_p[:3].copy(), scale_sig, cross_sig, n, n, rms,
-                           math.hypot(excess, par), cost, int(dof))
+                           math.hypot(excess, par), cost, int(dof), excess_sigma_g=excess)
     if use_mag:
         cal.dip_deg = math.degrees(p[k])
         cal.mag_rotation = exp_so3(p[k + 1:k + 4])

@@ -22,8 +22,14 @@ Covariance of the track residuals (joint, not per track)
     angle random walk ``N^2 T`` per track (N the static capture's noise density, T the integration
     time) plus the wander allowance ``(sigma_w T)^2``; plus the reference errors, propagated
     linearly from each rest's mean vectors through its Wahba attitude: accelerometer and
-    magnetometer noise (independent per rest) and the accelerometer's systematic allowance
-    (:data:`benchtool.fit.common.ACCEL_SYS_SIGMA_G`), which is shared by the rests taken in the
+    magnetometer noise (independent per rest), the accelerometer calibration's parameter
+    covariance when the session calibrated its scale (bias, scale, misalignment and the field's
+    rotation into its frame: one error for the session, moving every rest's vectors together,
+    :meth:`benchtool.fit.reference.AccelCalibration.rest_jacobians`: with 1 s rests, left out,
+    the RMS |err|/sigma of the 12 parameters was 1.185 on seeds 5-14 of the short-rests variant,
+    1.121 with it; 1.027 and 1.011 with 2.5 s rests) and the
+    accelerometer's systematic allowance (:data:`benchtool.fit.common.ACCEL_SYS_SIGMA_G`, or what
+    the calibration's parameters do not explain), which is shared by the rests taken in the
     same orientation (the end of one track and the start of the next): consecutive tracks'
     residuals are correlated and the whitening uses the full covariance.
 
@@ -164,16 +170,19 @@ class _Problem:
             sm_n[3 * i:3 * i + 3] = r.mag_sigma_mean_gauss
             grp.setdefault(r.orientation, []).append(i)
         cov += (La * sa_n ** 2) @ La.T + (Lm * sm_n ** 2) @ Lm.T
+        sys_a = data.accel_sys_sigma_g
         ac = data.accel_cal
         if ac is not None and nr and ac.cov.size and np.all(np.isfinite(ac.cov)):
-            # the accelerometer's calibration (and the field's rotation into its frame), one for the
-            # session: its errors move every rest's vectors together
+            # the accelerometer's calibration (with the field's rotation into its frame) is one for
+            # the session, from its rests: its parameters' errors move every rest's vectors together
+            # and do not average down with the rests' length or number
             rs = [r for _, r in sorted(rest_ids.values(), key=lambda x: x[0])]
             Da, Dm = ac.rest_jacobians(np.array([r.accel_mean_g for r in rs]),
                                        np.array([r.mag_mean_gauss for r in rs]))
             Lc = La @ Da.reshape(3 * nrest, -1) + Lm @ Dm.reshape(3 * nrest, -1)
             cov += Lc @ ac.cov @ Lc.T
-        sys_a = data.accel_sys_sigma_g
+            if data.accel_shared_sigma_g is not None:  # the rest of the allowance, by orientation
+                sys_a = data.accel_shared_sigma_g
         if sys_a > 0:
             for ids in grp.values():
                 Lg = sum(La[:, 3 * i:3 * i + 3] for i in ids)
