@@ -305,3 +305,40 @@ def test_accel_calibration_from_many_poses_leaves_a_changed_field_out():
     a0, m0 = _rests(16, bias, 5, scale=scale)
     cal0 = refcal.accel_calibration_from_rests(a0, np.full(16, 1e-4), m0, np.full(16, 2e-4))
     assert cal0.ok and cal0.mag_rotation is not None and not any("left out" in n for n in cal0.notes)
+
+
+def test_accel_calibration_error_is_shared_by_the_rests_as_its_covariance_says():
+    """The accelerometer's calibration from the rests (bias, scale, misalignment and the field's
+    rotation into its frame) is one error for the session: every rest's vectors move with it, and
+    it does not cancel in the relative rotation between two rests (a track's reference). Monte
+    Carlo over the rests' noise (ADIS16405-like 1 s rests: the field's noise a quarter of the
+    accelerometer's in angle): the rests' noise alone predicts a third of that error's variance;
+    with the calibration's covariance through :meth:`AccelCalibration.rest_jacobians` (what the 3d
+    fit's track covariance now adds) it is covered (a little over: the calibration follows the
+    rests' own noise in part)."""
+    n, sa, sm = 16, 3e-4, 5e-5
+    rng = np.random.default_rng(7)
+    R = so3.exp_so3(rng.normal(0, 1.2, (n, 3)))
+    dip = math.radians(64.0)
+    B = 0.46 * np.array([math.cos(dip), 0.0, -math.sin(dip)])
+    a0 = np.einsum("nji,j->ni", R, [0.0, 0.0, 1.0]) * (1.0 + np.array([0.004, -0.003, 0.002])) \
+        + np.array([0.012, -0.018, 0.009])
+    m0 = np.einsum("nji,j->ni", R, B)
+    full, noise = [], []
+    for _ in range(40):
+        a, m = a0 + rng.normal(0, sa, (n, 3)), m0 + rng.normal(0, sm, (n, 3))
+        cal = refcal.accel_calibration_from_rests(a, np.full(n, sa), m, np.full(n, sm))
+        assert cal.ok and cal.level == "full" and cal.mag_rotation is not None
+        v, w = cal.apply(a), cal.apply_mag(m)
+        rs = att.rest_attitudes(v, w, np.full(n, sa), np.full(n, sm))
+        Da, Dm = cal.rest_jacobians(v, w)
+        for i in range(n - 1):
+            j = i + 1
+            dR = rs[i].R.T @ rs[j].R
+            e = so3.log_so3(dR.T @ R[i].T @ R[j])  # the truth's frame is the calibrated one (M symmetric)
+            Cn = rs[j].cov + dR.T @ rs[i].cov @ dR
+            Lc = rs[j].jac @ np.vstack([Da[j], Dm[j]]) - dR.T @ rs[i].jac @ np.vstack([Da[i], Dm[i]])
+            full.append(e @ np.linalg.solve(Cn + Lc @ cal.cov @ Lc.T, e) / 3)
+            noise.append(e @ np.linalg.solve(Cn, e) / 3)
+    assert np.mean(noise) > 2.0, np.mean(noise)
+    assert 0.6 < np.mean(full) < 1.15, np.mean(full)
