@@ -25,9 +25,9 @@ draws no fit can separate; so a per-dump 1.3x is out of reach of any fit (measur
 warmup seed 4, where the held-out minute's own error is the smallest, 0.135°: the bias alone
 gives 2.11 there). Per variant over seeds 0-4 the default-base variants measure 1.10-1.37
 (expected from the covariances 1.13-1.38); over seeds 0-14 hard-iron 1.21, misaligned 1.21,
-dropouts 1.18, worst-case 1.12. short-rests (1 s rests) stays over: 1.35 over seeds 0-14, where
-its covariance predicts 1.19-1.22 (the fit's σ optimistic with 1 s rests: reported by the bench,
-left to be understood). The paper's 3 tracks cannot set scale and cross well enough: 3.05
+dropouts 1.18, worst-case 1.12. short-rests (1 s rests) stays over: 1.35-1.36 over seeds 0-14, where
+its covariance predicts 1.20 (the bias's error with 1 s rests is larger than its σ, not through the
+references: bench/bench_variants.py says what is known). The paper's 3 tracks cannot set scale and cross well enough: 3.05
 aggregate (covariance: 3.76); few-tracks 1.53 (1.53): both judged against their covariance only.
 Here the 14 dumps on the default procedure's tracks pool to 1.22.
 

@@ -11,8 +11,8 @@ pauses, rates, drops, warm-ups, errors) are the variant's own.
 Why the base matters (bench/bench_variants.py): a held-out minute of motion integrated with the
 fitted parameters, against the true parameters' on the same samples, aggregated over seeds 0-4,
 is at 1.10-1.37x on the default procedure's tracks (their covariances expect 1.13-1.38; over
-seeds 0-14 1.12-1.21 for hard-iron, misaligned, dropouts and worst-case, 1.35 for the 1 s rests
-of short-rests); on the paper's 3 tracks scale and cross are not determined well enough: 3.05x
+seeds 0-14 1.12-1.21 for hard-iron, misaligned, dropouts and worst-case, 1.35-1.36 for the 1 s
+rests of short-rests, bench/bench_variants.py says why); on the paper's 3 tracks scale and cross are not determined well enough: 3.05x
 (the covariance expects 3.76), few-tracks 1.53x (1.53).
 """
 
