@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..so3 import _unit, exp_so3
+from ..so3 import _unit, exp_so3, log_so3, right_jacobian, skew
 
 
 # --- self-calibration of the reference sensors from the session itself -----------------------------
@@ -346,7 +346,8 @@ class AccelCalibration:
     the rotation ``mag_rotation`` that maps the (hard/soft-iron calibrated) field into this frame.
     ``level``: "full" (bias, scale, misalignment: 9 parameters), "scale" (bias and scale: 6) or
     "bias" (3). ``sys_sigma_g``: per-axis allowance for what remains at each rest (the scatter of
-    |a_cal| about 1 g beyond the noise, and the parameters' own uncertainty)."""
+    |a_cal| about 1 g beyond the noise, ``excess_sigma_g``, and the parameters' own uncertainty,
+    :meth:`rest_jacobians` and :attr:`cov` for that one in full)."""
 
     level: str
     bias_g: np.ndarray
@@ -368,6 +369,7 @@ class AccelCalibration:
     ok: bool = True
     reason: str = ""
     notes: list = field(default_factory=list)
+    excess_sigma_g: float = 0.0  # the part of sys_sigma_g beyond the parameters' own uncertainty
 
     @property
     def scale(self) -> np.ndarray:
@@ -386,6 +388,35 @@ class AccelCalibration:
         if self.mag_rotation is None:
             return np.asarray(m, float)
         return np.asarray(m, float) @ self.mag_rotation.T
+
+    def rest_jacobians(self, accel_cal: np.ndarray, mag_cal: np.ndarray | None = None) -> tuple:
+        """(Da, Dm), each (n, 3, len(names)): how an error of the parameters (their order in
+        :attr:`names`, covariance :attr:`cov`) moves the calibrated accelerometer vectors
+        ``accel_cal`` (n, 3: ``M^-1 (a - bias)``) and field vectors ``mag_cal`` (n, 3, rotated by
+        :attr:`mag_rotation`; zeros when None). The parameters are estimated once for the session
+        from its rests, so their errors move every rest alike: they do not average down with the
+        rests' length or number."""
+        v = np.asarray(accel_cal, float).reshape(-1, 3)
+        n = v.shape[0]
+        Mi = np.linalg.inv(self.M)
+        D = np.zeros((n, 3, len(self.names)))
+        Dm = np.zeros_like(D)
+        col = {nm: j for j, nm in enumerate(self.names)}
+        for ax in range(3):  # d(M^-1 (a - b)) = -M^-1 (db + dM v)
+            D[:, :, col[f"bias_{'xyz'[ax]}"]] = -Mi[:, ax]
+            if f"scale_{'xyz'[ax]}" in col:
+                D[:, :, col[f"scale_{'xyz'[ax]}"]] = -Mi[:, ax][None] * v[:, ax:ax + 1]
+        for i, j in ACCEL_CROSS_IDX:
+            nm = f"cross_{'xyz'[i]}{'xyz'[j]}"
+            if nm in col:  # the symmetric pair M[i, j] = M[j, i]
+                D[:, :, col[nm]] = -(Mi[:, i][None] * v[:, j:j + 1] + Mi[:, j][None] * v[:, i:i + 1])
+        if mag_cal is not None and self.mag_rotation is not None and "mag_rot_x" in col:
+            # exp(p + d) = exp(Jl d) exp(p): the field turns by Jl d, d m = -[m]x Jl d
+            Jl = right_jacobian(log_so3(self.mag_rotation)).T
+            m = np.asarray(mag_cal, float).reshape(-1, 3)
+            k = col["mag_rot_x"]
+            Dm[:, :, k:k + 3] = -np.einsum("nij,jk->nik", skew(m), Jl)
+        return D, Dm
 
     def to_dict(self) -> dict:
         L = lambda x: None if x is None else np.asarray(x, float).tolist()  # noqa: E731
@@ -648,7 +679,7 @@ def _accel_fit_level(level: str, a, sa, mu, sd, use_mag: bool, iterations: int) 
     excess = math.sqrt(max(0.0, float(np.mean((nv - 1.0) ** 2 - sa ** 2))))
     par = _accel_param_allowance(p, cov, level, k, a, v)
     cal = AccelCalibration(level, b.copy(), M, cov, names, sd_p[:3].copy(), scale_sig, cross_sig, n, n, rms,
-                           math.hypot(excess, par), cost, int(dof))
+                           math.hypot(excess, par), cost, int(dof), excess_sigma_g=excess)
     if use_mag:
         cal.dip_deg = math.degrees(p[k])
         cal.mag_rotation = exp_so3(p[k + 1:k + 4])
