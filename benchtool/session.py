@@ -76,8 +76,13 @@ class SimBench:
         self.sim.start()
         return src
 
-    def unplug(self) -> None:
-        self.sim.stop()
+    def unplug(self, at_sample: int | None = None) -> None:
+        """Pull the cable: now, or when the sensor reaches sample ``at_sample`` (the samples before
+        it still reach the host: :meth:`PtySimulator.unplug_at`)."""
+        if at_sample is None:
+            self.sim.stop()
+        else:
+            self.sim.unplug_at(at_sample)
 
     def stop(self) -> None:
         for s in self.sims:
@@ -267,7 +272,7 @@ def cli_session(args) -> int:
         if bench is not None:
             src = bench.open_source(capture, engine.source_callback())
             if hand is not None:
-                hand.sim = bench.sim
+                hand.attach(bench.sim)
             engine.source_label = bench.port
             return src
         return open_real(engine)
@@ -376,17 +381,19 @@ def _run_tui(engine, bench, speed: float) -> int:
 
 
 def run_session(procedure, *, bench=None, source=None, capture_dir, profiles_dir, serial=None, auto=True,
-                on_state=None) -> Engine:
+                on_state=None, sync: bool | None = None) -> Engine:
     """Programmatic use (tests, bench scripts): an engine wired to ``bench`` (a :class:`SimBench`)
-    or a started ``source`` factory, not yet started."""
+    or a started ``source`` factory, not yet started. ``sync``: the simulated hand waits for the
+    session (:class:`SimulatedHand`; default: with ``auto``); an operator-driven test sets it, so the
+    session's samples do not depend on how fast the host runs the operator."""
     capture = CaptureWriter(capture_dir, metadata={"procedure": procedure.name, "serial": serial,
                                                    "source": "simulated" if bench else "serial"},
                             background_sync=True)
-    hand = SimulatedHand(bench.sim, procedure.simulate.tracks, sync=auto) if bench else None
+    hand = SimulatedHand(bench.sim, procedure.simulate.tracks, sync=auto if sync is None else sync) if bench else None
 
     def reconnect(engine):
         src = bench.open_source(capture, engine.source_callback())
-        hand.sim = bench.sim
+        hand.attach(bench.sim)
         engine.source_label = bench.port
         return src
 

@@ -70,51 +70,77 @@ WARM_C = 34.0  # a unit already at the procedure's 34 °C: a 5 s warm-up, for te
 
 
 def live_session(tmp_path, *, seed=1, plan=(), start_temp_c=None, **sections):
+    """An operator-driven session on the simulated bench over a real pty. The simulated hand waits
+    for the session (sync): the sensor stands still at each decision until the test's operator
+    acts, so the session's samples (where each track starts, what the fit sees) are the seed's
+    whatever the host's speed; only how long it takes in wall time depends on the machine."""
     proc = load_procedure(short_procedure(tmp_path / "p.toml", simulate={"tracks": list(plan)}, **sections))
     bench = SimBench(seed=seed, speed=SPEED, start_temp_c=start_temp_c)
     eng = run_session(proc, bench=bench, capture_dir=tmp_path / "cap", profiles_dir=tmp_path / "profiles",
-                      auto=False)
+                      auto=False, sync=True)
     return eng, bench, SessionApp(eng, simulated=True, speed=SPEED)
 
 
-async def operate(pilot, eng, *, stop=None, on_failed=None, timeout: float = 1800.0) -> None:
+def longest_session_s(p) -> float:
+    """The most sample time a session of procedure ``p`` takes while it gets anywhere: the connect
+    and warm-up timeouts, every still step restarted as often as allowed and every track (extras
+    too) attempted as often as allowed. A session past that goes round in circles."""
+    stills = (p.static.duration_s + p.attitude.duration_s) * (p.static.max_restarts + 1)
+    tracks = (p.tracks.count + p.tracks.extra_max) * p.tracks.max_attempts * p.tracks.duration_s
+    return p.connect.timeout_s + p.warmup.timeout_s + stills + tracks
+
+
+def session_at(st) -> str:
+    """Where a session is, for a failure message: step, status, phase, track, sample time, message."""
+    if st is None:
+        return "no state from the engine yet"
+    tr = f" track {st.track['k']} attempt {st.track['attempt']}" if st.track and st.step == "tracks" else ""
+    link = f", link {st.link.get('status')}" + (f" ({st.link_problem})" if st.link_problem else "")
+    return (f"{st.step} {st.status}{' ' + st.phase if st.phase else ''}{tr} at {st.sample_time_s:.1f} s of sample "
+            f"time{link}: {st.message or st.instruction}")
+
+
+async def operate(pilot, eng, *, stop=None, on_failed=None) -> None:
     """The operator: Enter when a step is done, Space when a track is ready; ``on_failed`` decides
-    at a failed step (default: r); returns when ``stop(state)`` or the session ends. A hang is the
-    session's sample time standing still for HANG_S (a loaded machine only slows it down);
-    ``timeout`` caps the whole."""
-    t0 = time.monotonic()
+    at a failed step (default: r); returns when ``stop(state)`` or the session ends. Fails, saying
+    where the session is, on a hang: its sample time standing still for HANG_S (the simulated hand
+    waits for the session, so nothing else stops it), or running past the longest session the
+    procedure allows (going round in circles). A loaded machine only makes both take longer."""
+    budget_s = longest_session_s(eng.p)
     last = None
-    progress = (None, t0)  # (sample time, when it last moved)
-    while time.monotonic() - t0 < timeout:
+    progress = (None, time.monotonic())  # (sample time, when it last moved)
+    while True:
         await pilot.pause(0.03)
         st = eng.latest
         now = time.monotonic()
-        if st is None or st.sample_time_s != progress[0]:
-            progress = (st and st.sample_time_s, now)
+        t_s = st.sample_time_s if st is not None else None
+        if t_s != progress[0]:
+            progress = (t_s, now)
         elif now - progress[1] > HANG_S:
-            raise AssertionError(f"the session stood still for {HANG_S:g} s at {st.step} {st.status}: {st.message}")
+            raise AssertionError(f"the session stood still for {HANG_S:g} s: {session_at(st)}")
         if st is None:
             continue
         if st.finished or (stop is not None and stop(st)):
             return
-        key = (st.version, st.step, st.status)
-        if (st.step, st.status, st.track and st.track.get("k")) == last:
+        if st.sample_time_s > budget_s:
+            raise AssertionError(f"the session did not get there in {budget_s:.0f} s of sample time (the longest "
+                                 f"this procedure allows): {session_at(st)}")
+        here = (st.step, st.status, st.track and st.track.get("k"))
+        if here == last:
             continue
         c = st.commands
         if st.status == "failed":
-            last = (st.step, st.status, st.track and st.track.get("k"))
+            last = here
             if on_failed is not None:
                 await on_failed(pilot, st)
             else:
                 await press(pilot, "r")
         elif st.status == "ready" and "start" in c:
-            last = (st.step, st.status, st.track and st.track.get("k"))
+            last = here
             await press(pilot, "space")
         elif (st.status == "done" and ("next" in c or "start" in c)) or (st.status == "ready" and "next" in c):
-            last = (st.step, st.status, st.track and st.track.get("k"))
+            last = here
             await press(pilot, "enter")
-        del key
-    raise AssertionError(f"the session did not get there in {timeout:g} s (at {eng.latest.step} {eng.latest.status})")
 
 
 # --- whole sessions through the keys ---------------------------------------------------------------
@@ -125,7 +151,8 @@ def test_whole_session_with_a_rejected_track_redone(tmp_path):
     seen = {}
 
     async def on_failed(pilot, st):
-        assert st.step == "tracks", st.message
+        # the one rejection: track 2's saturating attempt (the session is the seed's, sample for sample)
+        assert st.step == "tracks" and st.track["k"] == 2 and "saturation" in st.message, session_at(st)
         # the rejection as drawn (the app draws the engine's state a moment after it changes)
         await wait_on(pilot, lambda: "REJECTED" in screen_text(app), f"the rejection drawn ({st.message})")
         seen.setdefault("rejected", screen_text(app))
@@ -206,9 +233,13 @@ def test_unplugged_cable_shows_a_message_and_reconnects(tmp_path):
 
     async def run():
         async with app.run_test(size=SIZE) as pilot:
-            await operate(pilot, eng, stop=lambda st: st.step == "static" and (st.progress or 0) > 0.2)
-            t0 = time.monotonic()
-            bench.unplug()
+            await operate(pilot, eng, stop=lambda st: st.step == "warmup" and st.status == "done")
+            # the cable comes out 10 s into the static capture (it starts where the warm-up ended;
+            # the sensor waits within 6 s of that until Enter): a sample, not a wall-clock moment,
+            # so the step is cut however far ahead of the session the stream runs
+            bench.unplug(at_sample=eng.index_to_sensor(eng.edge) + int(10.0 * bench.sensor.sample_rate_hz))
+            await operate(pilot, eng, stop=lambda st: st.step == "static" and bench.sim.unplugged_at is not None)
+            t0 = bench.sim.unplugged_at
             slept, n = 0.0, 0  # how long the test's own 30 ms pauses took: how starved this process is
 
             def whole(text):  # the message whole: what happened, what is kept, what to do
@@ -216,7 +247,7 @@ def test_unplugged_cable_shows_a_message_and_reconnects(tmp_path):
                 return "disconnected" in t and "capture so far is kept" in t and "r: reconnect" in t
 
             while not whole(screen_text(app)):
-                assert time.monotonic() - t0 < HANG_S, f"no disconnected message in {HANG_S:g} s"
+                assert time.monotonic() - t0 < HANG_S, f"no disconnected message in {HANG_S:g} s: {session_at(eng.latest)}"
                 a = time.monotonic()
                 await pilot.pause(0.03)
                 slept, n = slept + time.monotonic() - a, n + 1

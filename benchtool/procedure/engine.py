@@ -240,16 +240,25 @@ class Engine(SampleStore):
             return None
         return int(i) - self._epoch_base + self._epoch_k0 + self._epoch_dropped
 
+    @property
+    def sample_exact(self) -> bool:
+        """Every step edge is a sample the data define (the end of the step before, a duration, a
+        settled bin), never the sample a command or a batch happened to arrive at: with ``--auto``,
+        and with a simulated hand that waits for the session (``SimulatedHand(sync=True)``: the
+        simulated sensor stands still at each decision until the operator acts). The same seed then
+        gives the same session, sample for sample, however fast the host runs it."""
+        return self.auto or bool(getattr(self.hand, "sync", False))
+
     def hand_hold(self, i: int) -> None:
-        """(--auto, simulated hand) The session's next decision falls at sample ``i`` (the end of the
-        step being judged): the simulated sensor waits there, so the hand acts at that sample."""
-        if self.hand is not None and self.auto:
+        """(sample-exact, simulated hand) The session's next decision falls at sample ``i`` (the end
+        of the step being judged): the simulated sensor waits there, so the hand acts at that sample."""
+        if self.hand is not None and self.sample_exact:
             k = self.index_to_sensor(i)
             if k is not None:
                 self.hand.hold_at(k)
 
     def hand_release(self) -> None:
-        if self.hand is not None and self.auto:
+        if self.hand is not None and self.sample_exact:
             self.hand.release()
 
     # --- capture events ---------------------------------------------------------------------
@@ -604,12 +613,12 @@ class Engine(SampleStore):
             if not getattr(st, "holds_hand", False):
                 self.hand_release()
             self.later(st.begin)
-            if self.auto and getattr(st, "from_edge", False):
+            if self.sample_exact and getattr(st, "from_edge", False):
                 self.later(lambda: self._from_edge(st))
         self.changed(force=True)
 
     def _from_edge(self, st) -> None:
-        """(--auto) A data-taking step starts where the previous step ended, inside the batch that
+        """(sample-exact) A data-taking step starts where the previous step ended, inside the batch that
         carried that end: the samples after it go to the new step now. So every step's edges are
         sample indices the data define (a duration, a settled bin), not the batch timing."""
         if st is self.current and self.edge is not None and self.edge < self.n and st.status == RUNNING:

@@ -5,12 +5,16 @@ the simulated sensor queues rest, motion, rest from its current time. The hand a
 attempt's sample indices in the *sensor's* count; the engine maps them to its own (received)
 sample count with the stream's sequence numbers (:meth:`Engine._sensor_to_index`).
 
-``sync=True`` (``--auto``: nobody's reaction time to model): the hand acts at the samples the
-session defines, not whenever the wall clock has got to. The session says where its next decision
-falls (:meth:`SimulatedHand.hold_at`: the end of the still step or track it is judging) and the
-pty simulator waits there (:meth:`PtySimulator.hold_at`); the attempt the session then starts
-begins exactly at that sample, and the simulator waits again at the attempt's end. So the same seed
-gives the same session, sample for sample, however the batches arrive.
+``sync=True`` (``--auto``: nobody's reaction time to model; the live tests: an operator whose
+reaction time is the host's speed): the hand acts at the samples the session defines, not whenever
+the wall clock has got to. The session says where its next decision falls
+(:meth:`SimulatedHand.hold_at`: the end of the still step or track it is judging) and the pty
+simulator waits there (:meth:`PtySimulator.hold_at`) until the session moves on, however long that
+takes; the attempt the session then starts begins exactly at that sample, and the simulator waits
+again at the attempt's end (:attr:`Engine.sample_exact`: every step starts where the last ended).
+So the same seed gives the same session, sample for sample, however the batches arrive and however
+slowly the operator answers. Without sync (a person at ``benchtool session --simulate``) the sensor
+streams on while they think, as a real one does, and a track starts where the stream has got to.
 """
 
 from __future__ import annotations
@@ -25,7 +29,6 @@ class SimulatedHand:
     motion, ending where it started); after the plan, "normal"."""
 
     def __init__(self, sim, plan=(), *, sync: bool = False) -> None:
-        self.sim = sim
         self.sync = bool(sync)
         self.sensor = getattr(sim, "sensor", sim)
         self.plan = list(plan)
@@ -34,6 +37,15 @@ class SimulatedHand:
                 raise ValueError(f"unknown hand kind {k!r}")
         self.attempts = 0
         self.history: list = []
+        self.attach(sim)
+
+    def attach(self, sim) -> None:
+        """Act through ``sim`` (a reconnect brings a new simulator for the same sensor). (sync) It
+        streams nothing past its next sample until the session asks for more (the connect step's
+        first sample sets the first hold): from the first sample on, the stream never runs ahead
+        of the session's decisions, however long the host takes to make them."""
+        self.sim = sim
+        self.hold_at(int(self.sensor.samples) + 1)
 
     @property
     def seq0(self) -> int:

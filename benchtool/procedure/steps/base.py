@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import math
+
 from ..measure import FAIL, PASS, MeasurementSet, worst
 from ..state import DONE, FAILED, INTERRUPTED, PENDING, RUNNING, STEP_TITLES
 
@@ -13,8 +15,8 @@ class Step:
     overridable = False
     interruptible = True
     max_auto_redos = 0
-    from_edge = False  # --auto: starts at the sample where the previous step ended (Engine._goto)
-    holds_hand = False  # --auto: the simulated hand waits for this step's decisions (Engine.hand_hold)
+    from_edge = False  # sample-exact: starts at the sample where the previous step ended (Engine._goto)
+    holds_hand = False  # sample-exact: the simulated hand waits for this step's decisions (Engine.hand_hold)
 
     def __init_subclass__(cls, **kw) -> None:
         super().__init_subclass__(**kw)
@@ -42,11 +44,20 @@ class Step:
         return STEP_TITLES[self.key]
 
     def edge_sample(self) -> int:
-        """Where a step that takes no samples of its own (the fit, the save) starts and ends: in
-        --auto the sample where the previous step ended (:attr:`Engine.edge`, sample time), not the
-        end of the batch being processed; with an operator, the sample of their command."""
+        """Where a step that takes no samples of its own (the fit, the save) starts and ends: when
+        the session is sample-exact (:attr:`Engine.sample_exact`) the sample where the previous step
+        ended (:attr:`Engine.edge`), not the end of the batch being processed; else the sample of
+        the operator's command."""
         e = self.e
-        return int(e.edge) if e.auto and e.edge is not None and e.edge <= e.n else int(e.n)
+        return int(e.edge) if e.sample_exact and e.edge is not None and e.edge <= e.n else int(e.n)
+
+    def hold_past(self, i0: int, duration_s: float) -> None:
+        """(sample-exact, simulated hand) The sensor waits just past ``duration_s`` of samples from
+        sample ``i0``, this step's end (:meth:`Engine.hand_hold`): from the nominal rate, with room
+        for the clocks' tolerance."""
+        e = self.e
+        rate = float(e.info.nominal_rate_hz) if e.info is not None else e.fs
+        e.hand_hold(i0 + int(math.ceil(duration_s * rate * 1.01)) + 8)
 
     def keys(self, text: str) -> str:
         """An operator's key hint, left out in --auto (nobody to press it)."""

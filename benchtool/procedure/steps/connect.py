@@ -12,6 +12,7 @@ class ConnectStep(Step):
     key = "connect"
     overridable = True
     max_auto_redos = 2
+    holds_hand = True  # the stream waits past the measurement for the warm-up to begin at its end
 
     def begin(self) -> None:
         e = self.e
@@ -35,6 +36,7 @@ class ConnectStep(Step):
         if self.t0_us is None:
             self.i_start = i0
             self.t0_us = e.t_us_at(i0)
+            self.hold_past(i0, self.p.connect.measure_s)
         span = (e.t_last_us - self.t0_us) * 1e-6
         n = e.n - self.i_start
         need = self.p.connect.measure_s

@@ -26,7 +26,7 @@ def _thermal_fit(batch, steps):
 class FitStep(Step):
     key = "fit"
     overridable = True
-    holds_hand = True  # (--auto) an extra track the fit asks for starts where the last one ended
+    holds_hand = True  # (sample-exact) an extra track the fit asks for starts where the last one ended
 
     def __init__(self, engine) -> None:
         super().__init__(engine)
@@ -126,9 +126,9 @@ class FitStep(Step):
             self.finish_ok(msg + self.keys(" Enter: save."), sample=self._end_sample())
 
     def _end_sample(self) -> int | None:
-        """(--auto) The fit's end in the record: its start (it takes no samples; the worker's wall
-        time is not sample time). With an operator: None, the sample of the result's arrival."""
-        return self._edge if self.e.auto and self._edge is not None else None
+        """(sample-exact) The fit's end in the record: its start (it takes no samples; the worker's
+        wall time is not sample time). Else None: the sample of the result's arrival."""
+        return self._edge if self.e.sample_exact and self._edge is not None else None
 
     def commands(self) -> list:
         c = []

@@ -11,6 +11,7 @@ from .base import Step
 
 class IdentifyStep(Step):
     key = "identify"
+    holds_hand = True  # the connect step's hold stays: the warm-up begins where the connect ended
 
     def __init__(self, engine) -> None:
         super().__init__(engine)
@@ -22,7 +23,7 @@ class IdentifyStep(Step):
         e = self.e
         self.attempt += 1
         self.ms.clear()
-        self.open_event("identify", e.edge if e.auto and e.edge is not None else e.n)
+        self.open_event("identify", self.edge_sample())
         given = e.serial_given
         bridge = (e.info.serial if e.info is not None else "") or ""
         self.status = INPUT

@@ -48,7 +48,7 @@ class SaveStep(Step):
             self.outcome = PASS
             self.status = DONE
             self.message = f"Capture {where} complete" + (f": analyse it with `{hint} {where}`." if hint else ".")
-            self.close_open_event("pass", sample=self._edge if e.auto else None)
+            self.close_open_event("pass", sample=self._edge if e.sample_exact else None)
             e.finish("pass")
             return
         sha = ""
@@ -139,5 +139,5 @@ class SaveStep(Step):
         self.outcome = PASS
         self.status = DONE
         self.message = f"Saved {path}."
-        self.close_open_event("pass", sample=self._edge if e.auto else None, profile=str(path))
+        self.close_open_event("pass", sample=self._edge if e.sample_exact else None, profile=str(path))
         e.finish("pass")

@@ -3,8 +3,6 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from ..state import RUNNING
@@ -81,11 +79,8 @@ class StillStep(Step):
             self.i_start = i0
             self.t0_us = e.t_us_at(i0)
             self.open_event(self.key, i0, attempt=self.attempt, restart=self.restarts)
-            # (--auto, simulated hand) the sensor waits just past this step's end, for the step after
-            # it to begin at a defined sample (a track: the hand starts there); from the nominal
-            # rate, with room for the clocks' tolerance
-            rate = float(e.info.nominal_rate_hz) if e.info is not None else e.fs
-            e.hand_hold(i0 + int(math.ceil(self.duration_s() * rate * 1.01)) + 8)
+            # the step after begins at a defined sample (a track: the hand starts there)
+            self.hold_past(i0, self.duration_s())
         a = max(i0, self.i_start)
         b = e.batch(a, i1)
         t_end = self.t0_us + self.duration_s() * 1e6

@@ -87,7 +87,7 @@ class WarmupStep(Step):
         b = e.batch(i0, i1)
         t = (b.t_us - e.t_first_us) * 1e-6
         T = b.temp_c.astype(float)
-        # (--auto, simulated hand) the sensor streams at most LOOKAHEAD_S past what the session has
+        # (sample-exact, simulated hand) the sensor streams at most LOOKAHEAD_S past what the session has
         # judged: when the warm-up ends, the static step's hold (at its end) is still ahead of it
         rate = float(e.info.nominal_rate_hz) if e.info is not None else e.fs
         e.hand_hold(i1 + int(self.LOOKAHEAD_S * rate))

@@ -30,11 +30,19 @@ class PtySimulator:
     bridge, frames that do not fit in its transmit buffer (``tx_buffer_s`` of output, at least
     8 KiB) while the host is not reading are dropped whole; the stream's seq numbers show the
     gap (``samples_dropped`` counts them). Hand commands are forwarded to the sensor under a lock.
+
+    A hold (:meth:`hold_at`) stops the sample clock at a sensor sample until the session moves it or
+    lets it go: the session's next decision falls there and the hand acts at that sample, however
+    long the host takes to get there. It has no wall-clock timeout: letting a hold go after so many
+    seconds would make the session's samples depend on how fast the host runs (a slow fit or a
+    loaded machine would see the hand act elsewhere). While held, the bridge sends its INFO frame
+    every ``keepalive_s`` of wall time: the link's liveness is a transport matter, judged in wall
+    time by the reader's stall detector (1.5 s), as a real link's is; so the keepalive is wall time.
     """
 
     def __init__(self, sensor: SimulatedADIS16405 | None = None, *, seed: int = 0, speed: float = 1.0,
                  chunk_s: float = 0.02, tx_buffer_s: float = 0.25, duration_s: float | None = None,
-                 max_hold_s: float = 30.0, keepalive_s: float = 0.5, **sensor_kw) -> None:
+                 keepalive_s: float = 0.5, **sensor_kw) -> None:
         if speed <= 0:
             raise ValueError("speed must be > 0")
         self.sensor = sensor if sensor is not None else SimulatedADIS16405(seed, **sensor_kw)
@@ -57,17 +65,25 @@ class PtySimulator:
         self.samples_dropped = 0
         self.bytes_written = 0
         self.error: BaseException | None = None
-        self.max_hold_s = float(max_hold_s)
         self.keepalive_s = float(keepalive_s)
         self._hold: int | None = None  # sensor sample index the writer waits at (see hold_at)
         self.holds = 0  # holds reached (the writer waited at one)
-        self.hold_timeouts = 0  # holds let go after max_hold_s
+        self._cut: int | None = None  # sensor sample the cable comes out at (see unplug_at)
+        self.unplugged_at: float | None = None  # wall time (monotonic) the port closed at the cut
 
     def hold_at(self, k: int | None) -> None:
         """Generate up to sensor sample ``k`` (exclusive) and wait there; None: run freely.
         A ``k`` already generated holds nothing."""
         with self._lock:
             self._hold = None if k is None or int(k) <= self.sensor.samples else int(k)
+
+    def unplug_at(self, k: int) -> None:
+        """Pull the cable when the sensor reaches sample ``k``: the samples before it still reach
+        the host, then the port closes (readers see it vanish; ``unplugged_at`` says when). A test
+        that pulls it at a sample, not at a wall-clock moment, interrupts the same step however
+        far ahead of the session the stream runs."""
+        with self._lock:
+            self._cut = int(k)
 
     @property
     def hold(self) -> int | None:
@@ -189,7 +205,7 @@ class PtySimulator:
         wall0 = time.monotonic()
         k_start = sen.samples
         final = False
-        held_since = None  # wall time the writer reached the current hold
+        held = False  # the writer is waiting at the current hold
         alive_at = 0.0  # wall time of the last keep-alive INFO frame while held
         while not self._stop.is_set():
             tick = time.monotonic()
@@ -202,23 +218,23 @@ class PtySimulator:
                 if hold is not None and not final and sen.samples >= hold:  # waiting at the hold
                     due = 0
                     k_start = sen.samples - int(sim_s * fs)  # the pace resumes from here: no burst
-                    if held_since is None:
-                        held_since = alive_at = tick
+                    if not held:
+                        held, alive_at = True, tick
                         self.holds += 1
-                    elif tick - held_since > self.max_hold_s:
-                        self._hold = None
-                        self.hold_timeouts += 1
                     elif tick - alive_at >= self.keepalive_s:
                         alive_at = tick
                         pending += sen.info_frame
                 else:
-                    held_since = None
+                    held = False
                     if hold is not None and not final:
                         due = min(due, hold - sen.samples)
+                if self._cut is not None:
+                    due = min(due, self._cut - sen.samples)
                 if due > 0:
                     data, ends, is_sample = sen.read_frames(due)
                 else:
                     data = b""
+                cut = self._cut is not None and sen.samples >= self._cut
             if data:
                 self.samples_generated += int(is_sample.sum())
                 room = self.tx_buffer_bytes - len(pending)
@@ -227,7 +243,7 @@ class PtySimulator:
                     pending += data[: int(ends[nfit - 1])]
                 self.samples_sent += int(is_sample[:nfit].sum())
                 self.samples_dropped += int(is_sample[nfit:].sum())
-            if final:
+            if final or cut:
                 # what the transmit buffer holds still goes out while the host keeps reading (a
                 # loaded host may be seconds behind); a second without it taking a byte ends it
                 while pending and not self._stop.is_set():
@@ -235,6 +251,9 @@ class PtySimulator:
                     self._drain(pending, time.monotonic() + 1.0)
                     if len(pending) == left:
                         break
+                if cut:
+                    self.unplugged_at = time.monotonic()
+                    self.stop()
                 return
             deadline = tick + self.chunk_s
             self._drain(pending, deadline)
