@@ -59,6 +59,65 @@ def wait_until(cond, timeout: float, step: float = 0.02) -> bool:
     return cond()
 
 
+HANG_S = 60.0  # bounds a real hang only: a live session's waits are on its state, not on the wall clock
+
+
+def longest_session_s(p) -> float:
+    """The most sample time a session of procedure ``p`` takes while it gets anywhere: the connect
+    and warm-up timeouts, every still step restarted as often as allowed and every track (extras
+    too) attempted as often as allowed. A session past that goes round in circles."""
+    stills = (p.static.duration_s + p.attitude.duration_s) * (p.static.max_restarts + 1)
+    tracks = (p.tracks.count + p.tracks.extra_max) * p.tracks.max_attempts * p.tracks.duration_s
+    return p.connect.timeout_s + p.warmup.timeout_s + stills + tracks
+
+
+def session_at(st) -> str:
+    """Where a session is, for a failure message: step, status, phase, track, sample time, message."""
+    if st is None:
+        return "no state from the engine yet"
+    tr = f" track {st.track['k']} attempt {st.track['attempt']}" if st.track and st.step == "tracks" else ""
+    link = f", link {st.link.get('status')}" + (f" ({st.link_problem})" if st.link_problem else "")
+    return (f"{st.step} {st.status}{' ' + st.phase if st.phase else ''}{tr} at {st.sample_time_s:.1f} s of sample "
+            f"time{link}: {st.message or st.instruction}")
+
+
+class HangWatch:
+    """A live session's hang, whatever the host's speed: :meth:`check` fails, saying where the
+    session is, when its sample time has stood still for HANG_S of wall time (the simulated hand
+    waits for the session, so nothing else stops it) or has run past the longest session its
+    procedure allows (going round in circles). A loaded machine only makes both take longer."""
+
+    def __init__(self, eng) -> None:
+        self.eng = eng
+        self.budget_s = longest_session_s(eng.p)
+        self.t_s, self.since = None, time.monotonic()  # the session's sample time, and when it last moved
+
+    def check(self):
+        """The engine's latest state, after the checks."""
+        st = self.eng.latest
+        now = time.monotonic()
+        t_s = st.sample_time_s if st is not None else None
+        if t_s != self.t_s:
+            self.t_s, self.since = t_s, now
+        elif now - self.since > HANG_S:
+            raise AssertionError(f"the session stood still for {HANG_S:g} s: {session_at(st)}")
+        if t_s is not None and t_s > self.budget_s:
+            raise AssertionError(f"the session did not get there in {self.budget_s:.0f} s of sample time (the longest "
+                                 f"this procedure allows): {session_at(st)}")
+        return st
+
+
+def wait_session(eng, until=None) -> None:
+    """Wait (a thread's test) until ``until(state)`` or the session ends; fails on a hang only
+    (:class:`HangWatch`), not after so many seconds of a possibly loaded machine."""
+    watch = HangWatch(eng)
+    while not eng.finished.is_set():
+        st = watch.check()
+        if until is not None and st is not None and until(st):
+            return
+        time.sleep(0.02)
+
+
 # --- importable without Textual ------------------------------------------------------------------
 
 
@@ -358,7 +417,7 @@ def test_pty_session_auto_with_a_rejected_track(tmp_path):
     eng.on_state = states.append
     try:
         eng.start()
-        assert eng.wait(60), "session did not finish"
+        wait_session(eng)
     finally:
         bench.stop()
         eng.capture.close()
@@ -381,19 +440,31 @@ def test_unplugged_mid_step_clear_message_capture_kept_and_redone(tmp_path):
     proc = load_procedure(short_procedure(tmp_path / "p.toml", static={"duration_s": 20.0}))
     bench = SimBench(seed=5, speed=20)
     eng = run_session(proc, bench=bench, capture_dir=tmp_path / "cap", profiles_dir=tmp_path / "prof", auto=True)
+
+    cut = []
+
+    def cut_in_static(st):
+        # the cable comes out 5 s into the static capture: a sample, not a wall-clock moment (the
+        # stream runs up to the step's end ahead of the session). Placed as the step's first state
+        # is emitted, the sensor at most 6 s past the step's start, 14 s short of its end: a late
+        # placement cuts as soon as it is seen, still inside the step.
+        i_start = eng.step("static").i_start
+        if st.step == "static" and i_start is not None and not cut:
+            cut.append(eng.index_to_sensor(i_start) + int(5.0 * bench.sensor.sample_rate_hz))
+            bench.unplug(at_sample=cut[0])
+
+    eng.on_state = cut_in_static
     try:
         eng.start()
-        assert wait_until(lambda: eng.latest is not None and eng.latest.step == "static"
-                          and (eng.latest.progress or 0) > 0.2, 30)
-        t_unplug = time.monotonic()
-        bench.unplug()
+        wait_session(eng, until=lambda st: bench.sims[0].unplugged_at is not None)
+        t_unplug = bench.sims[0].unplugged_at
         assert wait_until(lambda: eng.latest.link_problem is not None, 2.0), "no message within 2 s"
         dt = time.monotonic() - t_unplug
         msg = eng.latest.link_problem
         assert "disconnected" in msg and str(tmp_path / "cap") in msg and "reconnect" in msg
         assert (tmp_path / "cap" / "raw.bin").stat().st_size > 0
         # --auto reconnects (the simulated bridge is plugged back in) and redoes the step
-        assert eng.wait(60), "session did not finish"
+        wait_session(eng)
     finally:
         bench.stop()
         eng.capture.close()
@@ -423,7 +494,7 @@ def test_real_device_auto_tracks_wait_for_motion_and_time_out(tmp_path):
     eng.attach_source(bench.open_source(cw, eng.source_callback()), bench.port)
     try:
         eng.start()
-        assert eng.wait(60)
+        wait_session(eng)
     finally:
         bench.stop()
         cw.close()

@@ -21,7 +21,7 @@ from benchtool.session import SimBench, run_session
 from benchtool.sources.simulated import SimulatedADIS16405
 from benchtool.tui.app import ConfirmScreen, SessionApp
 
-from test_procedure import events_of, short_procedure
+from test_procedure import HANG_S, HangWatch, events_of, session_at, short_procedure
 
 SIZE = (80, 24)
 SPEED = 20  # the pty, the reader, the engine and the UI in one process: 20x real time keeps up
@@ -43,9 +43,6 @@ async def press(pilot, key: str) -> None:
     ch = {"enter": "\r", "space": " ", "escape": "\x1b", "ctrl+c": "\x03"}.get(key, key if len(key) == 1 else None)
     pilot.app.post_message(events.Key(key, ch))
     await pilot.pause(0.02)
-
-
-HANG_S = 60.0  # bounds a real hang only: every wait below is on a state, not on the wall clock
 
 
 async def wait_for(pilot, cond, timeout: float = HANG_S) -> bool:
@@ -81,50 +78,19 @@ def live_session(tmp_path, *, seed=1, plan=(), start_temp_c=None, **sections):
     return eng, bench, SessionApp(eng, simulated=True, speed=SPEED)
 
 
-def longest_session_s(p) -> float:
-    """The most sample time a session of procedure ``p`` takes while it gets anywhere: the connect
-    and warm-up timeouts, every still step restarted as often as allowed and every track (extras
-    too) attempted as often as allowed. A session past that goes round in circles."""
-    stills = (p.static.duration_s + p.attitude.duration_s) * (p.static.max_restarts + 1)
-    tracks = (p.tracks.count + p.tracks.extra_max) * p.tracks.max_attempts * p.tracks.duration_s
-    return p.connect.timeout_s + p.warmup.timeout_s + stills + tracks
-
-
-def session_at(st) -> str:
-    """Where a session is, for a failure message: step, status, phase, track, sample time, message."""
-    if st is None:
-        return "no state from the engine yet"
-    tr = f" track {st.track['k']} attempt {st.track['attempt']}" if st.track and st.step == "tracks" else ""
-    link = f", link {st.link.get('status')}" + (f" ({st.link_problem})" if st.link_problem else "")
-    return (f"{st.step} {st.status}{' ' + st.phase if st.phase else ''}{tr} at {st.sample_time_s:.1f} s of sample "
-            f"time{link}: {st.message or st.instruction}")
-
-
 async def operate(pilot, eng, *, stop=None, on_failed=None) -> None:
     """The operator: Enter when a step is done, Space when a track is ready; ``on_failed`` decides
-    at a failed step (default: r); returns when ``stop(state)`` or the session ends. Fails, saying
-    where the session is, on a hang: its sample time standing still for HANG_S (the simulated hand
-    waits for the session, so nothing else stops it), or running past the longest session the
-    procedure allows (going round in circles). A loaded machine only makes both take longer."""
-    budget_s = longest_session_s(eng.p)
+    at a failed step (default: r); returns when ``stop(state)`` or the session ends. Fails on a
+    hang only, saying where the session is (:class:`HangWatch`)."""
+    watch = HangWatch(eng)
     last = None
-    progress = (None, time.monotonic())  # (sample time, when it last moved)
     while True:
         await pilot.pause(0.03)
-        st = eng.latest
-        now = time.monotonic()
-        t_s = st.sample_time_s if st is not None else None
-        if t_s != progress[0]:
-            progress = (t_s, now)
-        elif now - progress[1] > HANG_S:
-            raise AssertionError(f"the session stood still for {HANG_S:g} s: {session_at(st)}")
+        st = watch.check()
         if st is None:
             continue
         if st.finished or (stop is not None and stop(st)):
             return
-        if st.sample_time_s > budget_s:
-            raise AssertionError(f"the session did not get there in {budget_s:.0f} s of sample time (the longest "
-                                 f"this procedure allows): {session_at(st)}")
         here = (st.step, st.status, st.track and st.track.get("k"))
         if here == last:
             continue
