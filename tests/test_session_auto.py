@@ -127,9 +127,10 @@ def test_auto_session_redoes_a_rejected_track(tmp_path, capsys):
 def test_ctrl_c_aborts_and_keeps_the_capture(tmp_path, capsys):
     caps = tmp_path / "caps"
 
+    ended = threading.Event()
+
     def interrupt_during_tracks():
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < 120:  # (a loaded host: the warm-up may take a while of wall time)
+        while not ended.is_set():  # (no wall-clock bound: a loaded host takes longer to get there)
             subs = list(caps.glob("*/events.jsonl")) if caps.exists() else []
             if subs and '"kind": "track"' in subs[0].read_text():
                 os.kill(os.getpid(), signal.SIGINT)
@@ -146,6 +147,7 @@ def test_ctrl_c_aborts_and_keeps_the_capture(tmp_path, capsys):
         rc = main(["session", "--simulate", "--auto", "--speed", "40", "--procedure", str(proc),
                    "--captures", str(caps), "--profiles", str(tmp_path / "profs")])
     finally:
+        ended.set()
         signal.signal(signal.SIGINT, prev)
     th.join(5)
     assert rc == 130

@@ -153,6 +153,17 @@ def test_whole_session_with_a_rejected_track_redone(tmp_path):
     starts = [e for e in ev if e["event"] == "input" and e.get("action") == "start"]
     assert len(starts) == len(reps)  # every attempt started by the operator's Space
     assert app.ui_updates > 20
+    # the session is the seed's whatever the host's speed (the hand waits for it): each data step
+    # starts where the one before ended (the first track: past the attitude's hold), a rejected
+    # track's redo where the rejected attempt would have ended; never after the operator's reaction
+    # time of samples streamed on (a loaded run had 9-55 s of them before each track)
+    data = [e for e in ev if e["event"] in ("step_start", "step_end")
+            and e.get("kind") in ("warmup", "static", "attitude", "track")]
+    track_n = int(eng.p.tracks.duration_s * 819.2)
+    for a, b in zip(data, data[1:]):
+        if b["event"] == "step_start":
+            gap = b["sample"] - a["sample"]
+            assert a["event"] == "step_end" and 0 <= gap <= (track_n if a.get("result") == "fail" else 40), (a, b)
 
 
 def test_quit_asks_first_then_aborts_keeping_the_capture(tmp_path):

@@ -613,16 +613,21 @@ class Engine(SampleStore):
             if not getattr(st, "holds_hand", False):
                 self.hand_release()
             self.later(st.begin)
-            if self.sample_exact and getattr(st, "from_edge", False):
-                self.later(lambda: self._from_edge(st))
+            if getattr(st, "from_edge", False):
+                self.from_edge(st)
         self.changed(force=True)
 
-    def _from_edge(self, st) -> None:
-        """(sample-exact) A data-taking step starts where the previous step ended, inside the batch that
-        carried that end: the samples after it go to the new step now. So every step's edges are
-        sample indices the data define (a duration, a settled bin), not the batch timing."""
-        if st is self.current and self.edge is not None and self.edge < self.n and st.status == RUNNING:
-            st.on_data(self.edge, self.n)
+    def from_edge(self, st) -> None:
+        """(sample-exact, next) A data-taking step starts where the previous step (or its failed
+        attempt) ended, inside the batch that carried that end: the samples after it go to the step
+        at once. So every step's edges are sample indices the data define (a duration, a settled
+        bin), not the batch timing."""
+        def feed():
+            if st is self.current and self.edge is not None and self.edge < self.n and st.status == RUNNING:
+                st.on_data(self.edge, self.n)
+
+        if self.sample_exact:
+            self.later(feed)
 
     def goto(self, key: str) -> None:
         self._goto(next(i for i, s in enumerate(self.steps) if s.key == key))

@@ -118,7 +118,17 @@ class Step:
         return False
 
     def redo(self) -> None:
+        """The step again: a failed attempt's redo starts where it ended when the session is
+        sample-exact (the stream waits there: no later sample would come), an interrupted one's
+        with the data that come next (a reconnect's new stream)."""
+        failed = self.status == FAILED
         self.close_open_event("redo", "redo")
+        self.restart()
+        if failed:
+            self.e.from_edge(self)
+
+    def restart(self) -> None:
+        """A new attempt of the step (:meth:`redo`)."""
         self.begin()
 
     def override(self, reason: str) -> None:
@@ -184,9 +194,13 @@ class Step:
         self._open = None
         self.e.event("step_end", **fields)
 
-    def finish_ok(self, message: str, sample: int | None = None, **kw) -> None:
+    def _mark_end(self, sample: int | None) -> None:
+        """Where the step (or attempt) ended: the next step, or a redo, starts there (sample-exact)."""
         if sample is not None or self.from_edge:
-            self.e.edge = int(self.e.n if sample is None else sample)  # the next step starts here
+            self.e.edge = int(self.e.n if sample is None else sample)
+
+    def finish_ok(self, message: str, sample: int | None = None, **kw) -> None:
+        self._mark_end(sample)
         self.outcome = worst(self.ms) if len(self.ms) else PASS
         self.status = DONE
         self.phase = ""
@@ -197,6 +211,7 @@ class Step:
         self.e.step_done(self)
 
     def finish_fail(self, message: str, sample: int | None = None, close: bool = True, **kw) -> None:
+        self._mark_end(sample)
         self.outcome = FAIL
         self.status = FAILED
         self.phase = ""

@@ -80,7 +80,7 @@ class ConnectStep(Step):
         dev = info.to_dict()
         e.update_meta(connect={"measurements": [m.to_dict() for m in ms]})
         if bad is not None:
-            self.finish_fail(f"{bad.label}: {bad.value_text()} (limit {bad.limit_text()})", device=dev)
+            self.finish_fail(f"{bad.label}: {bad.value_text()} (limit {bad.limit_text()})", device=dev, sample=i_end)
         else:
             self.finish_ok(f"{info.sensor.name} on {e.source_label or 'the link'}: {rate:.1f} Hz, ±{rng} °/s", device=dev,
                            sample=i_end)

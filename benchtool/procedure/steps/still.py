@@ -41,8 +41,7 @@ class StillStep(Step):
         self.countdown_s = self.duration_s()
         self.progress = 0.0
 
-    def redo(self) -> None:
-        self.close_open_event("redo", "redo")
+    def restart(self) -> None:
         self.restarts = 0
         self._start()
 
