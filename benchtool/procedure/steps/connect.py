@@ -12,6 +12,7 @@ class ConnectStep(Step):
     key = "connect"
     overridable = True
     max_auto_redos = 2
+    holds_hand = True  # the stream waits past the measurement for the warm-up to begin at its end
 
     def begin(self) -> None:
         e = self.e
@@ -35,6 +36,7 @@ class ConnectStep(Step):
         if self.t0_us is None:
             self.i_start = i0
             self.t0_us = e.t_us_at(i0)
+            self.hold_past(i0, self.p.connect.measure_s)
         span = (e.t_last_us - self.t0_us) * 1e-6
         n = e.n - self.i_start
         need = self.p.connect.measure_s
@@ -78,7 +80,7 @@ class ConnectStep(Step):
         dev = info.to_dict()
         e.update_meta(connect={"measurements": [m.to_dict() for m in ms]})
         if bad is not None:
-            self.finish_fail(f"{bad.label}: {bad.value_text()} (limit {bad.limit_text()})", device=dev)
+            self.finish_fail(f"{bad.label}: {bad.value_text()} (limit {bad.limit_text()})", device=dev, sample=i_end)
         else:
             self.finish_ok(f"{info.sensor.name} on {e.source_label or 'the link'}: {rate:.1f} Hz, ±{rng} °/s", device=dev,
                            sample=i_end)
