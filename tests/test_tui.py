@@ -21,7 +21,7 @@ from benchtool.session import SimBench, run_session
 from benchtool.sources.simulated import SimulatedADIS16405
 from benchtool.tui.app import ConfirmScreen, SessionApp
 
-from test_procedure import events_of, short_procedure
+from test_procedure import HANG_S, HangWatch, events_of, session_at, short_procedure
 
 SIZE = (80, 24)
 SPEED = 20  # the pty, the reader, the engine and the UI in one process: 20x real time keeps up
@@ -43,9 +43,6 @@ async def press(pilot, key: str) -> None:
     ch = {"enter": "\r", "space": " ", "escape": "\x1b", "ctrl+c": "\x03"}.get(key, key if len(key) == 1 else None)
     pilot.app.post_message(events.Key(key, ch))
     await pilot.pause(0.02)
-
-
-HANG_S = 60.0  # bounds a real hang only: every wait below is on a state, not on the wall clock
 
 
 async def wait_for(pilot, cond, timeout: float = HANG_S) -> bool:
@@ -70,51 +67,46 @@ WARM_C = 34.0  # a unit already at the procedure's 34 °C: a 5 s warm-up, for te
 
 
 def live_session(tmp_path, *, seed=1, plan=(), start_temp_c=None, **sections):
+    """An operator-driven session on the simulated bench over a real pty. The simulated hand waits
+    for the session (sync): the sensor stands still at each decision until the test's operator
+    acts, so the session's samples (where each track starts, what the fit sees) are the seed's
+    whatever the host's speed; only how long it takes in wall time depends on the machine."""
     proc = load_procedure(short_procedure(tmp_path / "p.toml", simulate={"tracks": list(plan)}, **sections))
     bench = SimBench(seed=seed, speed=SPEED, start_temp_c=start_temp_c)
     eng = run_session(proc, bench=bench, capture_dir=tmp_path / "cap", profiles_dir=tmp_path / "profiles",
-                      auto=False)
+                      auto=False, sync=True)
     return eng, bench, SessionApp(eng, simulated=True, speed=SPEED)
 
 
-async def operate(pilot, eng, *, stop=None, on_failed=None, timeout: float = 1800.0) -> None:
+async def operate(pilot, eng, *, stop=None, on_failed=None) -> None:
     """The operator: Enter when a step is done, Space when a track is ready; ``on_failed`` decides
-    at a failed step (default: r); returns when ``stop(state)`` or the session ends. A hang is the
-    session's sample time standing still for HANG_S (a loaded machine only slows it down);
-    ``timeout`` caps the whole."""
-    t0 = time.monotonic()
+    at a failed step (default: r); returns when ``stop(state)`` or the session ends. Fails on a
+    hang only, saying where the session is (:class:`HangWatch`)."""
+    watch = HangWatch(eng)
     last = None
-    progress = (None, t0)  # (sample time, when it last moved)
-    while time.monotonic() - t0 < timeout:
+    while True:
         await pilot.pause(0.03)
-        st = eng.latest
-        now = time.monotonic()
-        if st is None or st.sample_time_s != progress[0]:
-            progress = (st and st.sample_time_s, now)
-        elif now - progress[1] > HANG_S:
-            raise AssertionError(f"the session stood still for {HANG_S:g} s at {st.step} {st.status}: {st.message}")
+        st = watch.check()
         if st is None:
             continue
         if st.finished or (stop is not None and stop(st)):
             return
-        key = (st.version, st.step, st.status)
-        if (st.step, st.status, st.track and st.track.get("k")) == last:
+        here = (st.step, st.status, st.track and st.track.get("k"))
+        if here == last:
             continue
         c = st.commands
         if st.status == "failed":
-            last = (st.step, st.status, st.track and st.track.get("k"))
+            last = here
             if on_failed is not None:
                 await on_failed(pilot, st)
             else:
                 await press(pilot, "r")
         elif st.status == "ready" and "start" in c:
-            last = (st.step, st.status, st.track and st.track.get("k"))
+            last = here
             await press(pilot, "space")
         elif (st.status == "done" and ("next" in c or "start" in c)) or (st.status == "ready" and "next" in c):
-            last = (st.step, st.status, st.track and st.track.get("k"))
+            last = here
             await press(pilot, "enter")
-        del key
-    raise AssertionError(f"the session did not get there in {timeout:g} s (at {eng.latest.step} {eng.latest.status})")
 
 
 # --- whole sessions through the keys ---------------------------------------------------------------
@@ -125,7 +117,8 @@ def test_whole_session_with_a_rejected_track_redone(tmp_path):
     seen = {}
 
     async def on_failed(pilot, st):
-        assert st.step == "tracks", st.message
+        # the one rejection: track 2's saturating attempt (the session is the seed's, sample for sample)
+        assert st.step == "tracks" and st.track["k"] == 2 and "saturation" in st.message, session_at(st)
         # the rejection as drawn (the app draws the engine's state a moment after it changes)
         await wait_on(pilot, lambda: "REJECTED" in screen_text(app), f"the rejection drawn ({st.message})")
         seen.setdefault("rejected", screen_text(app))
@@ -160,6 +153,17 @@ def test_whole_session_with_a_rejected_track_redone(tmp_path):
     starts = [e for e in ev if e["event"] == "input" and e.get("action") == "start"]
     assert len(starts) == len(reps)  # every attempt started by the operator's Space
     assert app.ui_updates > 20
+    # the session is the seed's whatever the host's speed (the hand waits for it): each data step
+    # starts where the one before ended (the first track: past the attitude's hold), a rejected
+    # track's redo where the rejected attempt would have ended; never after the operator's reaction
+    # time of samples streamed on (a loaded run had 9-55 s of them before each track)
+    data = [e for e in ev if e["event"] in ("step_start", "step_end")
+            and e.get("kind") in ("warmup", "static", "attitude", "track")]
+    track_n = int(eng.p.tracks.duration_s * 819.2)
+    for a, b in zip(data, data[1:]):
+        if b["event"] == "step_start":
+            gap = b["sample"] - a["sample"]
+            assert a["event"] == "step_end" and 0 <= gap <= (track_n if a.get("result") == "fail" else 40), (a, b)
 
 
 def test_quit_asks_first_then_aborts_keeping_the_capture(tmp_path):
@@ -206,9 +210,13 @@ def test_unplugged_cable_shows_a_message_and_reconnects(tmp_path):
 
     async def run():
         async with app.run_test(size=SIZE) as pilot:
-            await operate(pilot, eng, stop=lambda st: st.step == "static" and (st.progress or 0) > 0.2)
-            t0 = time.monotonic()
-            bench.unplug()
+            await operate(pilot, eng, stop=lambda st: st.step == "warmup" and st.status == "done")
+            # the cable comes out 10 s into the static capture (it starts where the warm-up ended;
+            # the sensor waits within 6 s of that until Enter): a sample, not a wall-clock moment,
+            # so the step is cut however far ahead of the session the stream runs
+            bench.unplug(at_sample=eng.index_to_sensor(eng.edge) + int(10.0 * bench.sensor.sample_rate_hz))
+            await operate(pilot, eng, stop=lambda st: st.step == "static" and bench.sim.unplugged_at is not None)
+            t0 = bench.sim.unplugged_at
             slept, n = 0.0, 0  # how long the test's own 30 ms pauses took: how starved this process is
 
             def whole(text):  # the message whole: what happened, what is kept, what to do
@@ -216,7 +224,7 @@ def test_unplugged_cable_shows_a_message_and_reconnects(tmp_path):
                 return "disconnected" in t and "capture so far is kept" in t and "r: reconnect" in t
 
             while not whole(screen_text(app)):
-                assert time.monotonic() - t0 < HANG_S, f"no disconnected message in {HANG_S:g} s"
+                assert time.monotonic() - t0 < HANG_S, f"no disconnected message in {HANG_S:g} s: {session_at(eng.latest)}"
                 a = time.monotonic()
                 await pilot.pause(0.03)
                 slept, n = slept + time.monotonic() - a, n + 1

@@ -156,6 +156,9 @@ class ReferenceCalibration:
     report: dict = field(default_factory=dict)  # FitData.calibration
     notes: list = field(default_factory=list)
     allowance_source: str = ""  # where accel_sys_sigma_g comes from
+    # the part of accel_sys_sigma_g that the calibration's parameter covariance (accel_cal.cov) does
+    # not describe: what the 3d fit shares by orientation beside that covariance; None: all of it
+    accel_shared_sigma_g: float | None = None
     # tracks whose rests are not in the session's one field (name -> why): left out of the
     # magnetometer's calibration, gravity only (:func:`field_changes`)
     mag_disturbed: dict = field(default_factory=dict)
@@ -407,8 +410,12 @@ def _calibrate_accel(rc: ReferenceCalibration, means: RestMeans, calibrate_accel
                 # bias and scale only: the misalignment (the larger part of the allowance)
                 # is still in the references, whatever the |g| scatter says (6 poses for 6
                 # parameters leave it no room to show)
-                rc.accel_sys_sigma_g = ac.sys_sigma_g if ac.level == "full" else max(ac.sys_sigma_g,
-                                                                                     accel_allowance(sensor)[1])
+                least = 0.0 if ac.level == "full" else accel_allowance(sensor)[1]
+                rc.accel_sys_sigma_g = max(ac.sys_sigma_g, least)
+                # the 3d fit propagates the parameters' covariance itself (shared by every rest,
+                # :meth:`benchtool.fit.reference.AccelCalibration.rest_jacobians`): beside it, by
+                # orientation, only what the parameters do not explain
+                rc.accel_shared_sigma_g = max(ac.excess_sigma_g, least)
             what = "bias, scale and misalignment" if ac.level == "full" else "bias and scale (too few poses for the misalignment)"
             rc.notes.append(f"accelerometer {what} from {n_poses} poses ({ac.n_rests} rests): bias "
                             f"{np.round(ac.bias_g * 1e3, 1).tolist()} mg, scale {np.round(ac.scale * 1e6).astype(int).tolist()} ppm; "
@@ -468,6 +475,7 @@ def track_data(x: SessionArrays, rest_of: dict, *, gyro_range_dps: float, have_m
         reason, nsat, ndrop = track_checks(x, ts, rb, ra, gyro_range_dps=gyro_range_dps, g_tol=g_tol)
         tw = gw = dR = cov = pre = None
         gravity_only = False
+        magnetic = None
         rot = float("nan")
         tdur = float("nan")
         if rb is not None and ra is not None:
@@ -481,15 +489,18 @@ def track_data(x: SessionArrays, rest_of: dict, *, gyro_range_dps: float, have_m
                                            dip_tol_deg=mag_dip_tol_deg) if have_mag else "no magnetometer"
             if why is None and mag_disturbed and ts.name in mag_disturbed:
                 why = mag_disturbed[ts.name]
+            if have_mag:
+                magnetic = why
             if ts.kept_gravity_only:  # the session's choice stands, whatever the check above says
                 gravity_only = True
-                flags.append(f"magnetic disturbance: kept gravity-only by {ts.kept_gravity_only} in the session"
+                magnetic = f"kept gravity-only by {ts.kept_gravity_only} in the session"
+                flags.append(f"magnetic disturbance: {magnetic}"
                              + (f" (the fit's own check: {why})" if why else " (the fit's own check found none)"))
             elif why is not None:
                 gravity_only = True
                 flags.append(f"magnetic disturbance ({why}): gravity only" if have_mag else "no magnetometer: gravity only")
         tracks.append(TrackData(ts.name, not reason, reason, flags, gravity_only, tw, gw, rb, ra, tdur, dR,
-                                cov, rot, nsat, ndrop, pre, x.accel_g[w0:w1] if tw is not None else None))
+                                cov, rot, nsat, ndrop, pre, x.accel_g[w0:w1] if tw is not None else None, magnetic))
     return tracks
 
 
