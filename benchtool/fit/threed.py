@@ -667,8 +667,9 @@ def fit(data: FitData, *, min_tracks: int = 3, max_iter: int = 20, wander_dps: f
     if isinstance(prior_g_sigma, str):
         if prior_g_sigma != "auto":
             raise ValueError(f"prior_g_sigma must be a number, None or 'auto', not {prior_g_sigma!r}")
-        prior_g_sigma, g_source = prior_g_sigma_for(getattr(data, "sensor", None))
-        if use_g and g_source.startswith("wide"):
+        sensor = getattr(data, "sensor", None)
+        prior_g_sigma, g_source = prior_g_sigma_for(sensor)
+        if use_g and sensor is None:  # the wide one: no datasheet to name
             notes.append(f"g-sensitivity prior ±{prior_g_sigma:g} °/s/g 1σ ({g_source})")
     prob = _Problem(data, wander, g_sensitivity=use_g)
     npar = prob.n_par
