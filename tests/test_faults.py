@@ -813,30 +813,38 @@ def test_bridge_reports_an_invalid_serial(tmp_path, bridge):
     from benchtool.procedure import load_procedure
     from benchtool.session import SimBench, run_session
 
+    from test_procedure import HangWatch
+
     proc = load_procedure(None)
     bench = SimBench(seed=2, speed=20.0, serial=bridge)
     eng = run_session(proc, bench=bench, capture_dir=tmp_path / "cap", profiles_dir=tmp_path / "p", auto=False)
     try:
         eng.start()
-        deadline = time.monotonic() + 20
-        while time.monotonic() < deadline:
-            st = eng.latest
-            if st is not None and st.step == "identify" and st.status == "input":
+        # waits on the session's state (the identify step asking for the serial, or the session gone
+        # past it), not on the wall clock; HangWatch fails a real hang, saying where the session is
+        watch = HangWatch(eng)
+        while True:
+            st = watch.check()
+            if st is not None and (st.finished or st.step not in ("connect", "identify")
+                                   or (st.step == "identify" and st.status == "input")):
                 break
             if st is not None and st.step == "connect" and "start" in st.commands:
                 eng.command("start")
             elif st is not None and st.step == "connect" and "next" in st.commands:
                 eng.command("next")
             time.sleep(0.05)
-        st = eng.latest
         assert st.step == "identify" and st.status == "input", (st.step, st.status, st.message)
         assert "bridge reports serial" in st.message and "refused" in st.message
         assert repr(bridge[:40])[1:-1] in st.message or bridge[:40] in st.message
+        import threading
+
+        taken = threading.Event()
         eng.command("serial", value="TYPED-01")
-        deadline = time.monotonic() + 10
-        while time.monotonic() < deadline and eng.serial != "TYPED-01":
+        eng.post(taken.set)  # runs in the engine's thread after the command (one queue, in order)
+        while not taken.is_set() and not eng.finished.is_set():
+            watch.check()
             time.sleep(0.05)
-        assert eng.serial == "TYPED-01"
+        assert eng.serial == "TYPED-01", (eng.latest.step, eng.latest.status, eng.latest.message)
     finally:
         eng.command("abort", reason="test over")
         eng.wait(10)
@@ -853,16 +861,16 @@ def test_full_disk_session_cli(tmp_path, capsys):
     with small_fs(tmp_path, 2048) as mnt:
         if mnt is None:
             pytest.skip("cannot mount a tmpfs here (the writer's fault path is tested with ENOSPC injected)")
-        t0 = time.monotonic()
-        r = sub("session", "--simulate", "--auto", "--speed", "20", "--captures", mnt / "caps",
-                "--profiles", tmp_path / "p", timeout=120)
-        wall = time.monotonic() - t0
+        try:  # a hang guard only (a loop of reconnects, a session going on): ~4 s of wall time quiet
+            r = sub("session", "--simulate", "--auto", "--speed", "20", "--captures", mnt / "caps",
+                    "--profiles", tmp_path / "p", timeout=300)
+        except subprocess.TimeoutExpired as e:
+            pytest.fail(f"the session did not end within {e.timeout:g} s after its disk filled: {e.output!r}")
         text = r.stdout + r.stderr
         assert r.returncode == 2, text
         assert "Traceback" not in text
         assert text.count("No space left on device") == 1, text
         assert "LINK" not in text and "reconnect" not in text.lower()
-        assert wall < 60
         cap = next((mnt / "caps").iterdir())
         raw = cap / "raw.bin"
         size = raw.stat().st_size
@@ -871,6 +879,12 @@ def test_full_disk_session_cli(tmp_path, capsys):
         assert rc == 0, err
         s = json.loads(out)
         assert s["frames"] > 1000 and s["bytes"] == size
+        # the session stopped at the first failed write, in sample time whatever the host's speed: the
+        # fault is its last log line, at the sample time the capture ends (nothing went on after it)
+        log = [ln for ln in r.stdout.splitlines() if ln.startswith("[")]
+        assert "RECORDING STOPPED" in log[-1], r.stdout
+        at_s = float(re.match(r"\[\s*([0-9.]+) s\]", log[-1]).group(1))
+        assert abs(at_s - s["duration_s"]) < 0.5, (at_s, s["duration_s"])
 
 
 def test_full_disk_session_stops_within_a_second(tmp_path):

@@ -78,10 +78,13 @@ def live_session(tmp_path, *, seed=1, plan=(), start_temp_c=None, **sections):
     return eng, bench, SessionApp(eng, simulated=True, speed=SPEED)
 
 
-async def operate(pilot, eng, *, stop=None, on_failed=None) -> None:
+async def operate(pilot, eng, *, stop=None, on_failed=None, redone=None) -> None:
     """The operator: Enter when a step is done, Space when a track is ready; ``on_failed`` decides
-    at a failed step (default: r); returns when ``stop(state)`` or the session ends. Fails on a
-    hang only, saying where the session is (:class:`HangWatch`)."""
+    at a failed step (default: r); r at a step the link's loss interrupted once the data resumed
+    (a loaded host: the reader's 1.5 s wall-clock stall detector fired inside the step), each
+    appended to ``redone`` (step, track) so the test can account for the extra attempt; returns
+    when ``stop(state)`` or the session ends. Fails on a hang only, saying where the session is
+    (:class:`HangWatch`)."""
     watch = HangWatch(eng)
     last = None
     while True:
@@ -92,10 +95,20 @@ async def operate(pilot, eng, *, stop=None, on_failed=None) -> None:
         if st.finished or (stop is not None and stop(st)):
             return
         here = (st.step, st.status, st.track and st.track.get("k"))
-        if here == last:
-            continue
+        if st.status == "running":
+            last = None  # the key pressed was taken: the same state again later is a new one (a step redone)
+        if here == last or getattr(pilot.app, "_latest", st) is not st:
+            continue  # (a key applies to the state the app holds: act once it holds this one)
         c = st.commands
-        if st.status == "failed":
+        if st.status == "interrupted":
+            # as the message asks: r once the data come again (while the link is still lost the
+            # banner says so and r would reconnect; a real hang leaves the sample time standing)
+            if st.link_problem is None and "redo" in c:
+                last = here
+                if redone is not None:
+                    redone.append((st.step, st.track and st.track.get("k")))
+                await press(pilot, "r")
+        elif st.status == "failed":
             last = here
             if on_failed is not None:
                 await on_failed(pilot, st)
@@ -115,6 +128,7 @@ async def operate(pilot, eng, *, stop=None, on_failed=None) -> None:
 def test_whole_session_with_a_rejected_track_redone(tmp_path):
     eng, bench, app = live_session(tmp_path, seed=1, plan=["normal", "saturating"], start_temp_c=WARM_C)
     seen = {}
+    redone = []  # steps a link stall interrupted (a loaded host), redone by the operator
 
     async def on_failed(pilot, st):
         # the one rejection: track 2's saturating attempt (the session is the seed's, sample for sample)
@@ -126,7 +140,7 @@ def test_whole_session_with_a_rejected_track_redone(tmp_path):
 
     async def run():
         async with app.run_test(size=SIZE) as pilot:
-            await operate(pilot, eng, on_failed=on_failed)  # 8 tracks
+            await operate(pilot, eng, on_failed=on_failed, redone=redone)  # 8 tracks
             assert eng.finished.is_set()
             await wait_on(pilot, lambda: "SESSION PASS" in screen_text(app), "the end screen")
             seen["end"] = screen_text(app)
@@ -150,20 +164,28 @@ def test_whole_session_with_a_rejected_track_redone(tmp_path):
     prof = tomllib.loads((tmp_path / "profiles" / "SIM-00001" / "current.toml").read_text())
     assert prof["session"]["outcome"] == "pass" and prof["session"]["auto"] is False
     ev = events_of(tmp_path / "cap")
+    # an attempt the link's loss cut (the reader's wall-clock stall detector on a loaded host): not
+    # judged, redone by the operator; each one the operator saw and redid is in the record
+    cut = [e for e in ev if e["event"] == "step_end" and str(e.get("reason", "")).startswith("link lost")]
+    assert len(cut) == len(redone), (cut, redone)
     starts = [e for e in ev if e["event"] == "input" and e.get("action") == "start"]
-    assert len(starts) == len(reps)  # every attempt started by the operator's Space
+    cut_tracks = [e for e in cut if e.get("kind") == "track"]
+    assert len(starts) == len(reps) + len(cut_tracks)  # every attempt started by the operator's Space
     assert app.ui_updates > 20
     # the session is the seed's whatever the host's speed (the hand waits for it): each data step
     # starts where the one before ended (the first track: past the attitude's hold), a rejected
     # track's redo where the rejected attempt would have ended; never after the operator's reaction
-    # time of samples streamed on (a loaded run had 9-55 s of them before each track)
+    # time of samples streamed on (a loaded run had 9-55 s of them before each track); an attempt
+    # the link's loss cut is redone, like a rejected one, within the attempt's own length of samples
+    # (the stream goes on to where the cut attempt would have ended and waits there)
     data = [e for e in ev if e["event"] in ("step_start", "step_end")
             and e.get("kind") in ("warmup", "static", "attitude", "track")]
     track_n = int(eng.p.tracks.duration_s * 819.2)
     for a, b in zip(data, data[1:]):
         if b["event"] == "step_start":
             gap = b["sample"] - a["sample"]
-            assert a["event"] == "step_end" and 0 <= gap <= (track_n if a.get("result") == "fail" else 40), (a, b)
+            redo = a.get("result") == "fail" or a in cut
+            assert a["event"] == "step_end" and 0 <= gap <= (track_n if redo else 40), (a, b)
 
 
 def test_quit_asks_first_then_aborts_keeping_the_capture(tmp_path):
@@ -352,6 +374,33 @@ def test_screens_at_80x24_are_deterministic(frozen_states, name, expect):
 @pytest.mark.parametrize("name", ["warmup", "track", "results"])
 def test_snapshot(frozen_states, snap_compare, name):
     assert snap_compare(_app(frozen_states[name]), terminal_size=SIZE)
+
+
+def test_a_key_typed_before_the_end_screen_is_drawn_leaves_it_up(frozen_states):
+    """Enter typed on the results screen, taken by the app after the session ended but before its
+    end screen was drawn (a loaded host; the key that saved, pressed twice): the end screen stays
+    up; an Enter on it then quits with the outcome."""
+    st = frozen_states["results"]
+    end = dataclasses.replace(st, step="end", status="finished", finished=True, outcome="pass", commands=(),
+                              title="Finished", instruction="", message="Session pass.", version=st.version + 1)
+
+    async def run():
+        app = _app(st)
+        async with app.run_test(size=SIZE) as pilot:
+            await pilot.pause()
+            assert "next" in st.commands and "⏎ Continue" in screen_text(app)
+            app.post_message(events.Key("enter", "\r"))  # the key first in the app's queue,
+            app.on_engine_state(end)  # then the engine's end (as its thread posts it)
+            await wait_on(pilot, lambda: "SESSION PASS" in screen_text(app), "the end screen drawn")
+            for _ in range(3):  # the early key's way through the screen and back to the bindings
+                await pilot.pause()
+            assert app.is_running and app.return_value is None, "the end screen went with a key typed before it"
+            assert "SESSION PASS" in screen_text(app)
+            await press(pilot, "enter")
+            await wait_on(pilot, lambda: app.return_value is not None, "Enter on the end screen: quit")
+        return app.return_value
+
+    assert asyncio.run(run()) == "pass"
 
 
 def test_light_theme_renders(frozen_states):

@@ -18,7 +18,7 @@ import os
 
 import numpy as np
 from rich.text import Text
-from textual import on
+from textual import events, on
 from textual.app import App, ComposeResult
 from textual.binding import Binding
 from textual.containers import Horizontal, Vertical, VerticalScroll
@@ -29,6 +29,11 @@ from textual.widgets import ContentSwitcher, Footer, Input, Static
 
 from ..procedure.state import SessionState
 from .widgets import AxisTable, BraillePlot, MeasurementList, Meter, StepsBar
+
+try:  # the clock Textual stamps its events with (a key's ``time``)
+    from textual._time import get_time as _event_clock
+except ImportError:  # pragma: no cover
+    from time import monotonic as _event_clock
 
 AX = "xyz"
 PANELS = ("connect", "identify", "warmup", "static", "attitude", "tracks", "fit", "save", "end")
@@ -588,6 +593,8 @@ class SessionApp(App):
         self._posted = False
         self._commands: tuple = ()
         self._quitting = False
+        self._end_at: float | None = None  # when the end screen had been drawn (Textual's clock)
+        self._input_at = float("-inf")  # when the newest key or click was typed (its event's time)
         self._main = None
         self.ui_updates = 0  # states rendered (the bench counts them)
         if _light_terminal():
@@ -684,8 +691,28 @@ class SessionApp(App):
         if st.commands != self._commands:
             self._commands = st.commands
             self.refresh_bindings()
+        if st.finished and self._end_at is None:
+            self.call_after_refresh(self._end_drawn)
         if st.finished and (self._quitting or self.exit_when_finished):
             self.exit(st.outcome)
+
+    def _end_drawn(self) -> None:
+        if self._end_at is None:
+            self._end_at = _event_clock()
+
+    async def on_event(self, event) -> None:
+        if isinstance(event, (events.Key, events.MouseDown, events.Click)):
+            self._input_at = max(self._input_at, event.time)  # the time the terminal gave it
+        await super().on_event(event)
+
+    def _at_end(self) -> bool:
+        """The session is over and the key (or click) being handled was typed once its end screen
+        was on the terminal. A key typed before (the Enter that saved, pressed twice; a key the app
+        takes only after the session ended: Textual hands a key to the screen and back before its
+        binding runs, and a loaded host is slower still) was meant for the screen before: it does
+        not dismiss the end screen unseen."""
+        return (self._latest is not None and self._latest.finished and self._end_at is not None
+                and self._input_at >= self._end_at)
 
     def _set(self, selector: str, text) -> None:
         Panel._set_w(self._q(selector, Static), text)
@@ -702,7 +729,7 @@ class SessionApp(App):
 
     def check_action(self, action: str, parameters) -> bool | None:
         c = self._cmds()
-        fin = self._latest is not None and self._latest.finished
+        fin = self._at_end()
         if action == "start":
             return "start" in c
         if action == "next":
@@ -725,7 +752,7 @@ class SessionApp(App):
 
     def action_next(self) -> None:
         c = self._cmds()
-        if self._latest is not None and self._latest.finished:
+        if self._at_end():
             self.exit(self._latest.outcome)
         elif "next" in c:
             self._send("next")
@@ -792,6 +819,8 @@ class SessionApp(App):
 
     def action_quit_session(self) -> None:
         st = self._latest
+        if st is not None and st.finished and not self._at_end():
+            return  # typed before the end screen was drawn (see _at_end)
         if st is None or st.finished or self.engine is None:
             self.exit(st.outcome if st is not None else None)
             return
