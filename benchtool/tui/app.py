@@ -692,13 +692,9 @@ class SessionApp(App):
             self._commands = st.commands
             self.refresh_bindings()
         if st.finished and self._end_at is None:
-            self.call_after_refresh(self._end_drawn)
+            self._end_at = _event_clock()  # the end screen from here on (drawn at the next refresh)
         if st.finished and (self._quitting or self.exit_when_finished):
             self.exit(st.outcome)
-
-    def _end_drawn(self) -> None:
-        if self._end_at is None:
-            self._end_at = _event_clock()
 
     async def on_event(self, event) -> None:
         if isinstance(event, (events.Key, events.MouseDown, events.Click)):
@@ -706,8 +702,8 @@ class SessionApp(App):
         await super().on_event(event)
 
     def _at_end(self) -> bool:
-        """The session is over and the key (or click) being handled was typed once its end screen
-        was on the terminal. A key typed before (the Enter that saved, pressed twice; a key the app
+        """The session is over and the key (or click) being handled was typed once the app had
+        rendered its end screen. A key typed before (the Enter that saved, pressed twice; a key the app
         takes only after the session ended: Textual hands a key to the screen and back before its
         binding runs, and a loaded host is slower still) was meant for the screen before: it does
         not dismiss the end screen unseen."""
