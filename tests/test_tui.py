@@ -45,12 +45,20 @@ async def press(pilot, key: str) -> None:
     await pilot.pause(0.02)
 
 
+async def poll(seconds: float) -> None:
+    """Let the app run (its messages, its redraws: the same event loop) for ``seconds`` between two
+    looks at a state. Not Pilot.pause: that first walks every widget of the screen through its
+    message queue and waits for each, a round trip that cost the live tests' polls (every 10-30 ms
+    for a whole session) most of their CPU; a key pressed is still followed by one (see press)."""
+    await asyncio.sleep(seconds)
+
+
 async def wait_for(pilot, cond, timeout: float = HANG_S) -> bool:
     t0 = time.monotonic()
     while time.monotonic() - t0 < timeout:
         if cond():
             return True
-        await pilot.pause(0.03)
+        await poll(0.03)
     return cond()
 
 
@@ -88,7 +96,7 @@ async def operate(pilot, eng, *, stop=None, on_failed=None, redone=None) -> None
     watch = HangWatch(eng)
     last = None
     while True:
-        await pilot.pause(0.03)
+        await poll(0.03)
         st = watch.check()
         if st is None:
             continue
@@ -443,8 +451,10 @@ class Fed:
         proc = load_procedure(short_procedure(tmp_path / "p.toml", simulate={"tracks": list(plan)}, **sections))
         self.sen = SimulatedADIS16405(seed, start_temp_c=start_temp_c)
         self.cw = CaptureWriter(tmp_path / "cap")
+        # a state after every chunk (not every 50 ms of wall time): the test's operator reads the
+        # state of the chunk it fed last, however fast or slowly the host runs
         self.eng = Engine(proc, self.cw, profiles_dir=tmp_path / "profiles", hand=SimulatedHand(self.sen, plan),
-                          auto=False, source_label="simulated")
+                          auto=False, source_label="simulated", emit_interval_s=0.0)
         self.feed = SimFeed(self.sen, self.cw)
         self.app = SessionApp(self.eng, simulated=True, speed=20)
         self.tmp = tmp_path
@@ -453,12 +463,13 @@ class Fed:
         return self.eng.latest
 
     async def run(self, pilot, until, *, max_s=400.0, operate=True, each=None):
-        """Feed until ``until(state)``; Enter/Space as an operator would (``operate``)."""
+        """Feed until ``until(state)``; Enter/Space as an operator would (``operate``). Each chunk
+        once the engine has taken the one before (and any command): the states are the chunks'."""
         eng = self.eng
         for _ in range(int(max_s / 0.25)):
-            while eng._q.qsize() > 2:
-                await pilot.pause(0.005)
-            await pilot.pause(0.01)
+            await poll(0.001)
+            while eng._q.qsize():
+                await poll(0.002)
             st = eng.latest
             if st is not None and until(st):
                 return st
