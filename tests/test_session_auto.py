@@ -213,7 +213,10 @@ def _session_vs_bare_replay(tmp_path, sen) -> dict:
 
     proc = load_procedure()  # the default procedure: the shape of a real guided session
     cw = CaptureWriter(tmp_path / "cap")
-    eng = Engine(proc, cw, profiles_dir=tmp_path / "profs", hand=SimulatedHand(sen), auto=True, emit_interval_s=0)
+    # states only at each change of step or status (nothing here reads the others; a state after
+    # every chunk was a quarter of the session's CPU), whatever the wall clock: the same session
+    eng = Engine(proc, cw, profiles_dir=tmp_path / "profs", hand=SimulatedHand(sen), auto=True,
+                 emit_interval_s=float("inf"))
     SimFeed(sen, cw).run(eng, max_s=1800)
     cw.close()
     assert eng.outcome == "pass", eng.end_reason

@@ -18,8 +18,10 @@ from test_procedure import short_procedure
 def _engine(tmp_path, proc, name, seed=3):
     sen = SimulatedADIS16405(seed)
     cw = CaptureWriter(tmp_path / name)
+    # states only at each change of step or status (the tests read the engine, not its states; a
+    # state after every chunk was a quarter of a session's CPU), whatever the wall clock
     eng = Engine(proc, cw, profiles_dir=tmp_path / f"profiles-{name}", hand=SimulatedHand(sen, proc.simulate.tracks),
-                 auto=True, emit_interval_s=0.0)
+                 auto=True, emit_interval_s=float("inf"))
     return eng, SimFeed(sen, cw), cw
 
 
