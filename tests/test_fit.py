@@ -591,3 +591,27 @@ def test_the_refusal_reads_the_disturbed_tracks_not_the_notes():
            "away and redo them)" in said and "\n" not in said, said
     assert refusal([n.replace("the field", "the magnetic field") for n in data.notes]) == said
     assert refusal([]) == said
+
+
+def test_a_direct_fit_takes_its_default_prior_from_the_datas_own_sensor():
+    """``threed.fit(data)`` with no prior given: the ADIS16405's alignment prior for its own capture,
+    the wide one for data with no sensor model (an imported IMU), never the ADIS16405's figures
+    for another IMU; an unknown word is refused."""
+    from benchtool.protocol import decode_bytes
+
+    ses = sim.simulate_session(3, tracks=3)
+    batch = decode_bytes(ses.data).batch
+    data = FitData.from_batch(batch, segment.from_steps(batch, ses.steps))
+    assert data.sensor is not None
+    own = threed.fit(data)
+    assert own.extra["prior"] == "alignment"
+    assert any("ADIS16405" in n and "prior" in n for n in own.notes)
+    data.sensor = None  # the same samples as another IMU's: no datasheet figures here
+    other = threed.fit(data)
+    assert other.extra["prior"] == "wide"
+    prior_notes = [n for n in other.notes if "prior" in n]
+    assert prior_notes and not any("ADIS16405" in n for n in prior_notes), prior_notes
+    named = threed.fit(data, prior_scale_sigma=threed.PRIOR_WIDE_SCALE_SIGMA, prior_cross_sigma=threed.PRIOR_WIDE_CROSS_SIGMA)
+    assert np.allclose(named.theta, other.theta)
+    with pytest.raises(ValueError, match="prior_cross_sigma"):
+        threed.fit(data, prior_cross_sigma="narrow")

@@ -390,6 +390,22 @@ def sensor_priors(sensor=None) -> dict:
             "datasheet": (s.prior_scale_sigma, s.prior_cross_sigma_axis_to_axis)}
 
 
+def default_priors(data, prior_scale_sigma="auto", prior_cross_sigma="auto") -> tuple:
+    """(scale sigma, cross sigma) with each "auto" resolved for ``data``: its sensor model's
+    alignment prior (:func:`sensor_priors`), or the wide one when the data have no sensor model
+    (an imported recording's other IMU: no datasheet figures here); numbers and None as given."""
+    sensor = getattr(data, "sensor", None)
+    auto = (PRIOR_WIDE_SCALE_SIGMA, PRIOR_WIDE_CROSS_SIGMA) if sensor is None else sensor_priors(sensor)["alignment"]
+    out = []
+    for v, a, what in ((prior_scale_sigma, auto[0], "prior_scale_sigma"), (prior_cross_sigma, auto[1], "prior_cross_sigma")):
+        if isinstance(v, str):
+            if v != "auto":
+                raise ValueError(f"{what} must be a number, None or 'auto', not {v!r}")
+            v = a
+        out.append(v)
+    return tuple(out)
+
+
 def prior_name(prior_scale_sigma: float | None, prior_cross_sigma: float | None, sensor=None) -> str:
     """The name of a prior (replay's ``--prior`` keyword where it is one of them): "alignment" (the
     default: 2 % scale, 0.0101 cross on the ADIS16405), "datasheet" (2 %, 0.001: the gyro's
@@ -618,8 +634,8 @@ def _g_sensitivity_report(extra: dict, notes: list, theta: np.ndarray, full_cov:
 
 def fit(data: FitData, *, min_tracks: int = 3, max_iter: int = 20, wander_dps: float | None = None,
         bias_instability_dps: float | None = None, scale_covariance: str = "auto",
-        prior_scale_sigma: float | None = PRIOR_SCALE_SIGMA,
-        prior_cross_sigma: float | None = PRIOR_CROSS_SIGMA, g_sensitivity: bool = False,
+        prior_scale_sigma: float | None | str = "auto",
+        prior_cross_sigma: float | None | str = "auto", g_sensitivity: bool = False,
         prior_g_sigma: float | None | str = "auto") -> FitResult:
     """Fit bias, scale and cross-coupling to the used tracks and the rests (Gauss-Newton, analytic
     Jacobian). ``wander_dps``: in-session bias wander allowance (default half the in-run bias
@@ -629,8 +645,11 @@ def fit(data: FitData, *, min_tracks: int = 3, max_iter: int = 20, wander_dps: f
     reduced chi-square only when it is above its 99.9 % point), "always", or "never".
 
     ``prior_scale_sigma`` / ``prior_cross_sigma``: a weak zero-mean Gaussian prior on the scale
-    factors (2 %) and the cross-coupling (:data:`PRIOR_CROSS_SIGMA`, 0.0101: the gyro relative to
-    the accelerometer frame, both triads' axis-to-frame alignment); the paper bounds the same
+    factors and the cross-coupling; "auto" (the default): the data's sensor model's alignment prior
+    (:func:`sensor_priors`; the ADIS16405: 2 % and :data:`PRIOR_CROSS_SIGMA`, 0.0101: the gyro
+    relative to the accelerometer frame, both triads' axis-to-frame alignment), and for data with no
+    sensor model (an imported IMU) the wide one (:data:`PRIOR_WIDE_SCALE_SIGMA`,
+    :data:`PRIOR_WIDE_CROSS_SIGMA`), never another device's figures; the paper bounds the same
     parameters by its grid limits. Three tracks give exactly the 9 equations
     the 9 parameters need, and for some track geometries a combination of them is nearly
     undetermined; the prior keeps such a direction at its datasheet spread instead of letting noise
@@ -657,6 +676,7 @@ def fit(data: FitData, *, min_tracks: int = 3, max_iter: int = 20, wander_dps: f
     inst = data.bias_instability_dps if bias_instability_dps is None else float(bias_instability_dps)
     wander = 0.5 * data.bias_instability_dps if wander_dps is None else float(wander_dps)
     _require_equations(data, min_tracks)
+    prior_scale_sigma, prior_cross_sigma = default_priors(data, prior_scale_sigma, prior_cross_sigma)
     notes = []
     exc = None
     if g_sensitivity:
