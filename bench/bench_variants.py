@@ -24,8 +24,9 @@ procedure's tracks (``procedures/adis16405-simulated-identification.toml``, 8) f
   seed 4: the held-out minute's own error is the smallest there, 0.135°, and the bias alone gives
   2.11);
 - ``paper`` and ``few-tracks`` cannot reach 1.3 (their tracks do not set scale and cross well
-  enough): judged against their own covariance, the error the fit adds (sqrt(fit^2 - true^2))
-  within 2.5x the predicted ``added``; the table says what the covariance predicts;
+  enough): judged against their own covariance, the error the fit adds (the RMS rotation between
+  the attitudes the fitted and the true parameters integrate, :func:`added_by_fit_deg`) within
+  2.5x the predicted ``added``; the table says what the covariance predicts;
 - every dump a profile, >= 95 % of the parameters within 3 sigma.
 
 Measured (``--seeds 5 --decompose``, all variants, seeds 0-4, 900 s; then ``--seed0 5 --seeds 10``
@@ -91,7 +92,7 @@ PRIOR = "alignment"
 #   its seeds (RMS fitted / RMS true) within AGGREGATE_LIMIT, and every dump within PER_DUMP_LIMIT;
 # - the shapes with fewer tracks than the default procedure (COVARIANCE_JUDGED) cannot reach that:
 #   their held-out error is judged against what the fit's own covariance predicts, the error the
-#   fitted parameters add (sqrt(fit^2 - true^2)) within ADDED_FACTOR x the predicted ``added``
+#   fitted parameters add (added_by_fit_deg) within ADDED_FACTOR x the predicted ``added``
 #   (every dump, every variant);
 # - every dump gets a profile, and >= 95 % of all parameters lie within 3 sigma of the truth.
 AGGREGATE_LIMIT = 1.3
@@ -256,6 +257,7 @@ def run_one(variant: str, seed: int, workdir: Path, prior: str = PRIOR, continue
     th_true = e.calibration_truth(float(np.mean(h.temp_c)))
     parts = decompose(h, r.theta, th_true, U, b_static)
     parts["added"] = expected_added_deg(h, th_true, r.covariance, U)
+    parts["added_meas"] = added_error_rms_deg(h, r.theta, th_true, U)
     cont_fit = cont_true = float("nan")
     if continued:
         hc = sim.held_out_motion(ses, seed, continued=True)
@@ -279,9 +281,27 @@ def run(variants, seeds, workdir: Path, prior: str = PRIOR, continued: bool = Tr
 
 
 def added_by_fit_deg(r: Row) -> float:
-    """The error the fitted parameters add to the true ones' over the held-out minute,
-    ``sqrt(fit^2 - true^2)`` (0 if the fit did better)."""
+    """The error the fitted parameters add to the true ones' over the held-out minute, measured:
+    the RMS over the minute of the rotation between the attitudes the two integrate
+    (``parts["added_meas"]``, :func:`added_error_rms_deg`), what ``added`` predicts. A row without
+    it (an older pickle): ``sqrt(fit^2 - true^2)`` (0 if the fit did better), which also holds
+    the cross term of the held-out minute's own error with the fit's (either sign, as large as the
+    fit's own share: on short-rests seed 20 it gives 2.69x the predicted ``added``, the measured 1.92x)."""
+    if r.parts and "added_meas" in r.parts:
+        return float(r.parts["added_meas"])
     return math.sqrt(max(0.0, r.held_fit_deg ** 2 - r.held_true_deg ** 2))
+
+
+def added_error_rms_deg(h: sim.HeldOut, theta_fit: np.ndarray, theta_true: np.ndarray, U: np.ndarray) -> float:
+    """RMS over the held-out stretch of the rotation (deg) between the attitude integrated with the
+    fitted parameters and the one integrated with the true ones (both in the accelerometer frame,
+    every ``step_s`` as :func:`attitude_errors_deg`): the error the fit adds, without the held-out
+    minute's own (noise, wander), which both share."""
+    Kf, bf = theta_to_k(theta_fit)
+    Kt, bt = theta_to_k(theta_true)
+    ef, et = attitude_errors_deg(h, Kf, bf, U), attitude_errors_deg(h, Kt, bt, U)
+    d = so3.log_so3(np.swapaxes(so3.exp_so3(np.radians(et)), 1, 2) @ so3.exp_so3(np.radians(ef)))
+    return float(np.degrees(np.sqrt(np.mean(np.sum(d * d, axis=1)))))
 
 
 def verdicts(rows: list[Row]) -> dict:
@@ -349,7 +369,9 @@ def table(rows: list[Row]) -> str:
 def aggregate(rows: list[Row]) -> dict:
     """Per variant over its seeds: RMS of the fitted and of the true held-out errors, their ratio
     (the aggregate fitted/true), the median per-dump ratio, and the expected aggregate ratio from
-    the fits' own covariances (``sqrt(1 + mean added^2 / mean true^2)``)."""
+    the fits' own covariances (``sqrt(1 + mean added^2 / mean true^2)``), and the RMS of what the
+    fits measured add over the RMS of what their covariances predict (``adds_over_predicted``: 1 for
+    honest sigmas, seen from the held-out minute)."""
     out = {}
     for v in dict.fromkeys(r.variant for r in rows):
         ok = [r for r in rows if r.variant == v and r.profile]
@@ -361,7 +383,9 @@ def aggregate(rows: list[Row]) -> dict:
         exp = math.sqrt(1.0 + float(np.mean(add)) / t ** 2) if add else float("nan")
         cf = math.sqrt(float(np.mean([r.cont_fit_deg ** 2 for r in ok])))
         ct = math.sqrt(float(np.mean([r.cont_true_deg ** 2 for r in ok])))
-        out[v] = {"n": len(ok), "fit_rms_deg": f, "true_rms_deg": t, "ratio": f / t,
+        meas = [added_by_fit_deg(r) ** 2 for r in ok if r.parts and "added" in r.parts]
+        honest = math.sqrt(float(np.mean(meas)) / float(np.mean(add))) if add and np.mean(add) > 0 else float("nan")
+        out[v] = {"n": len(ok), "fit_rms_deg": f, "true_rms_deg": t, "ratio": f / t, "adds_over_predicted": honest,
                   "median": float(np.median([r.ratio for r in ok])), "expected": exp,
                   "tracks": sorted({r.tracks_used for r in ok}),
                   "cont_fit_rms_deg": cf, "cont_true_rms_deg": ct, "cont_ratio": cf / ct if ct > 0 else float("nan"),
@@ -373,12 +397,12 @@ def aggregate_table(rows: list[Row]) -> str:
     agg = aggregate(rows)
     ver = verdicts(rows)
     out = [f"{'variant':<15}{'base':>11}{'dumps':>6}{'tracks':>8}{'RMS fit °':>11}{'RMS true °':>12}{'fit/true':>10}"
-           f"{'median':>8}{'expect':>8}  {'criterion':<32}{'holds':<6}"
+           f"{'median':>8}{'expect':>8}{'adds/pred':>10}  {'criterion':<32}{'holds':<6}"
            f" continued: {'RMS fit °':>10}{'RMS true °':>12}{'fit/true':>10}{'median':>8}"]
     for v, a in agg.items():
         tr = "-".join(str(x) for x in (a["tracks"][0], a["tracks"][-1])) if len(a["tracks"]) > 1 else str(a["tracks"][0])
         out.append(f"{v:<15}{base_of(v):>11}{a['n']:>6}{tr:>8}{a['fit_rms_deg']:>11.3f}{a['true_rms_deg']:>12.3f}"
-                   f"{a['ratio']:>10.2f}{a['median']:>8.2f}{a['expected']:>8.2f}  {ver[v]['criterion']:<32}"
+                   f"{a['ratio']:>10.2f}{a['median']:>8.2f}{a['expected']:>8.2f}{a['adds_over_predicted']:>10.2f}  {ver[v]['criterion']:<32}"
                    f"{'yes' if ver[v]['ok'] else 'NO':<6} {'':>11}{a['cont_fit_rms_deg']:>10.3f}"
                    f"{a['cont_true_rms_deg']:>12.3f}{a['cont_ratio']:>10.2f}{a['cont_median']:>8.2f}")
     for v in ver:
@@ -398,9 +422,10 @@ def aggregate_table(rows: list[Row]) -> str:
 
 def parts_table(rows: list[Row]) -> str:
     """The held-out error's decomposition per dump (deg, RMS over the minute): the true
-    parameters with one group from the fit (each / true), and the references."""
+    parameters with one group from the fit (each / true), and the references; ``added`` what the
+    fit's covariance predicts it adds, ``adds`` what it measured adds (:func:`added_by_fit_deg`)."""
     out = [f"{'variant':<15}{'seed':>5}{'floor °':>9}{'static °':>10}{'true °':>8}{'bias °':>8}{'scale °':>9}"
-           f"{'cross °':>9}{'fit °':>8}{'added °':>9}   bias/true scale/true cross/true fit/true expect"]
+           f"{'cross °':>9}{'fit °':>8}{'added °':>9}{'adds °':>8}   bias/true scale/true cross/true fit/true expect"]
     for r in rows:
         if not r.profile or not r.parts:
             continue
@@ -408,7 +433,7 @@ def parts_table(rows: list[Row]) -> str:
         t = r.held_true_deg
         out.append(f"{r.variant:<15}{r.seed:>5}{p.get('floor', math.nan):>9.3f}{p.get('static', math.nan):>10.3f}"
                    f"{t:>8.3f}{p['bias']:>8.3f}{p['scale']:>9.3f}{p['cross']:>9.3f}{r.held_fit_deg:>8.3f}"
-                   f"{p.get('added', math.nan):>9.3f}"
+                   f"{p.get('added', math.nan):>9.3f}{p.get('added_meas', math.nan):>8.3f}"
                    f"   {p['bias'] / t:>9.2f}{p['scale'] / t:>11.2f}{p['cross'] / t:>11.2f}{r.ratio:>9.2f}"
                    f"{r.expected_ratio:>7.2f}")
     return "\n".join(out)
