@@ -36,18 +36,17 @@ tracks or more, seeds 0-4, 1.10-1.37 (their covariances expect 1.13-1.38): warmu
 stalled-heater 1.22, long-tracks 1.19, many-tracks 1.22, rates 1.24, worst-case 1.30, and
 hard-iron, misaligned and dropouts 1.32-1.33, where seeds 2 and 4 (one unit and one held-out
 minute for all three) give 1.5-1.7 each; over seeds 0-14 hard-iron 1.21, misaligned 1.21,
-dropouts 1.18, worst-case 1.12. short-rests (1 s rests) stays over: 1.37 on seeds 0-4, 1.35 over
-0-14 (1.36 once the accelerometer calibration's covariance entered the references, below), its
-covariance predicting 1.20; 1.32 on seeds 15-29 before it (1.24 predicted). What is known: its RMS
-|err|/sigma was 1.18 on seeds 5-14 (1.01 on seeds 15-34): the accelerometer's calibration from the
-rests (bias, scale, misalignment, the field's rotation into its frame: one error for the session,
-moving every rest's vectors together) was not in the references' covariance; with it (the 3d fit's
-track covariance) 1.12 on seeds 5-14 (2.5 s rests on the same units: 1.03 -> 1.01), and over seeds
-0-14 here 1.13 -> 1.08. The held-out excess is elsewhere: on the same units and held-out minutes,
-each group's added error (bias, scale, cross, one at a time) is 1.4-1.5x what the covariance
-predicts with 1 s rests and 0.6-1.2x with 2.5 s rests; the bias's own error, against the session's
-true bias, is 1.27x its statistical sigma with 1 s rests (0.97x with 2.5 s; no wander simulated),
-and true reference rotations leave that as it is (1.25x): the gyro's side of short rests, open.
+dropouts 1.18, worst-case 1.12. short-rests (1 s rests) sits nearest the limit: its covariance
+predicts 1.20, and over seeds 0-44 (``--variants short-rests --seeds 45 --decompose``) it measures
+1.28, in blocks of 15 seeds 1.36, 1.31 and 1.19 (predicted 1.20, 1.25, 1.17). Its sigmas are honest
+as the held-out minute sees them: what the fit measured adds (``adds``, :func:`added_by_fit_deg`)
+over what its covariance predicts is 1.04 over the 45 (0.99, 1.01, 1.11 per block); fit/true
+exceeds the prediction through the cross term of the held-out minute's own error with the fit's
+(correlation 0.12 pooled over the 45; per dump 0.09, standard error 0.06: 1.5 of them from 0). The bias's error against the
+session's true bias, once 1.27x its sigma on seeds 5-14, is 0.88-1.06x on seeds 15-44 (per axis),
+the static capture's and the rests' gyro means 1.04 and 1.02x theirs: seeds 5-14 were a poor
+draw. The accelerometer calibration's covariance in the references (the 3d fit's track
+covariance) took its RMS |err|/sigma over seeds 0-14 from 1.13 to 1.08.
 paper: 3.05 (its covariance expects 3.76); few-tracks 1.53 (1.53).
 
 A second held-out minute (``cont.``, reported beside the first, not instead of it): the same run of

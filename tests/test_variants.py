@@ -13,8 +13,9 @@ bench/bench_variants.py) is integrated with the fitted parameters and with the t
 
 Asserted, over every dump here: each gets a profile; >= 95 % of the parameters lie within 3σ of
 the truth (in the accelerometer frame); the error the fitted parameters add over the held-out
-minute (sqrt(fit^2 - true^2)) is within 2.5x of what the fit's own covariance predicts
-(``added``: its σ are honest), the bias alone (true scale and cross) within 2.5x of the true
+minute (the RMS rotation between the attitudes the fitted and the true parameters integrate,
+bench_variants.added_by_fit_deg) is within 2.5x of what the fit's own covariance predicts
+(``added``: its σ are honest), and pooled over every dump within 0.6-1.5x of it, the bias alone (true scale and cross) within 2.5x of the true
 parameters'. On the default procedure's tracks or more: the held-out error aggregated over the
 dumps (RMS fitted / RMS true, bench_variants.aggregate) within 1.3x, and each dump within 3x.
 
@@ -25,9 +26,9 @@ draws no fit can separate; so a per-dump 1.3x is out of reach of any fit (measur
 warmup seed 4, where the held-out minute's own error is the smallest, 0.135°: the bias alone
 gives 2.11 there). Per variant over seeds 0-4 the default-base variants measure 1.10-1.37
 (expected from the covariances 1.13-1.38); over seeds 0-14 hard-iron 1.21, misaligned 1.21,
-dropouts 1.18, worst-case 1.12. short-rests (1 s rests) stays over: 1.35-1.36 over seeds 0-14, where
-its covariance predicts 1.20 (the bias's error with 1 s rests is larger than its σ, not through the
-references: bench/bench_variants.py says what is known). The paper's 3 tracks cannot set scale and cross well enough: 3.05
+dropouts 1.18, worst-case 1.12. short-rests (1 s rests) sits nearest the limit: 1.28 over seeds
+0-44 (1.36 over seeds 0-14), its covariance predicting 1.20, while what the fit measured adds is
+1.04x what the covariance predicts (bench/bench_variants.py says what is known). The paper's 3 tracks cannot set scale and cross well enough: 3.05
 aggregate (covariance: 3.76); few-tracks 1.53 (1.53): both judged against their covariance only.
 Here the 14 dumps on the default procedure's tracks pool to 1.22.
 
@@ -125,6 +126,9 @@ def test_every_variant_within_3_sigma_and_the_default_procedures_within_1_3x_agg
     assert all(r.profile for r in rows), table
     Z = np.array([r.z for r in rows])
     assert (np.abs(Z) < 3).mean() >= 0.95, table
+    adds = float(np.sqrt(np.mean([bv.added_by_fit_deg(r) ** 2 for r in rows])))
+    pred = float(np.sqrt(np.mean([r.parts["added"] ** 2 for r in rows])))
+    assert 0.6 <= adds / pred <= 1.5, f"the fits add {adds / pred:.2f}x what their covariances predict\n{table}"
     base = [r for r in rows if r.variant in DEFAULT_BASE]
     fit = float(np.sqrt(np.mean([r.held_fit_deg ** 2 for r in base])))
     true = float(np.sqrt(np.mean([r.held_true_deg ** 2 for r in base])))
