@@ -25,8 +25,13 @@ procedure's tracks (``procedures/adis16405-simulated-identification.toml``, 8) f
   2.11);
 - ``paper`` and ``few-tracks`` cannot reach 1.3 (their tracks do not set scale and cross well
   enough): judged against their own covariance, the error the fit adds (the RMS rotation between
-  the attitudes the fitted and the true parameters integrate, :func:`added_by_fit_deg`) within
-  2.5x the predicted ``added``; the table says what the covariance predicts;
+  the attitudes the fitted and the true parameters integrate, :func:`added_by_fit_deg`) against
+  the predicted ``added``; the table says what the covariance predicts;
+- every variant, its sigmas as the held-out minute sees them: what the fits add within 1.5x of
+  what their covariances predict (RMS over the dumps, ``adds/pred``), and no dump's added error
+  less likely than p = 0.001 under its own covariance (:func:`added_tail_p`: 2.5x the expected
+  added has a 1.2 % chance when one direction carries it, so a per-dump 2.5x, the test's limit on
+  its 17 dumps, is crossed about twice by chance in 180 honest dumps);
 - every dump a profile, >= 95 % of the parameters within 3 sigma.
 
 Measured (``--seeds 5 --decompose``, all variants, seeds 0-4, 900 s; then ``--seed0 5 --seeds 10``
@@ -90,13 +95,19 @@ PRIOR = "alignment"
 # - every variant on the default procedure's tracks (or more): the held-out error aggregated over
 #   its seeds (RMS fitted / RMS true) within AGGREGATE_LIMIT, and every dump within PER_DUMP_LIMIT;
 # - the shapes with fewer tracks than the default procedure (COVARIANCE_JUDGED) cannot reach that:
-#   their held-out error is judged against what the fit's own covariance predicts, the error the
-#   fitted parameters add (added_by_fit_deg) within ADDED_FACTOR x the predicted ``added``
-#   (every dump, every variant);
+#   their held-out error is judged against what the fit's own covariance predicts: the error the
+#   fitted parameters add (added_by_fit_deg), over the variant's dumps, within HONEST_LIMIT x the
+#   predicted ``added`` (RMS over RMS), and no dump's less likely than ADDED_P under its own
+#   covariance (added_tail_p); both for every variant;
 # - every dump gets a profile, and >= 95 % of all parameters lie within 3 sigma of the truth.
 AGGREGATE_LIMIT = 1.3
 PER_DUMP_LIMIT = 3.0
-ADDED_FACTOR = 2.5
+ADDED_FACTOR = 2.5  # the test's per-dump limit on its 17 dumps (tests/test_variants.py)
+# the bench's (180 dumps at --seeds 15): a dump whose added error has less than this chance under
+# its own covariance (added_tail_p); 2.5x the expected added has a 1.2 % chance when one direction
+# carries it, so 180 honest dumps would cross 2.5x about twice by chance
+ADDED_P = 0.001
+HONEST_LIMIT = 1.5  # per variant: RMS of what the fits add over what their covariances predict
 COVARIANCE_JUDGED = ("paper", "few-tracks")
 
 
@@ -190,12 +201,12 @@ def attitude_error_rms_deg(h: sim.HeldOut, K: np.ndarray, b_dps: np.ndarray, U: 
     return float(np.sqrt(np.mean(np.sum(e * e, axis=1))))
 
 
-def expected_added_deg(h: sim.HeldOut, theta_true: np.ndarray, cov: np.ndarray, U: np.ndarray) -> float:
-    """The RMS attitude error over the held-out stretch that a parameter error distributed as the
-    fit's own covariance adds, in expectation, to the true parameters' (linearised: the error's
-    sensitivity to each parameter by a one-sigma difference; ``sqrt(tr(J P J^T) / m)``). What
-    any estimate with that covariance costs: with it, the expected fitted/true ratio is
-    ``sqrt(1 + added^2 / true^2)``."""
+def added_model(h: sim.HeldOut, theta_true: np.ndarray, cov: np.ndarray, U: np.ndarray) -> tuple[float, np.ndarray]:
+    """(expected added °, weights) of the error a parameter error distributed as the fit's own
+    covariance adds over the held-out stretch (linearised: the error's sensitivity ``J`` to each
+    parameter by a one-sigma difference). The squared RMS added error is then the quadratic form
+    ``sum_i w_i z_i^2`` in independent standard normals ``z``, ``w`` the eigenvalues of
+    ``L^T J^T J L / m`` (``P = L L^T``, ``m`` the error's points); its expectation is ``sum w``."""
     K, b = theta_to_k(theta_true)
     e0 = attitude_errors_deg(h, K, b, U).ravel()
     sd = np.sqrt(np.diag(cov))
@@ -206,7 +217,30 @@ def expected_added_deg(h: sim.HeldOut, theta_true: np.ndarray, cov: np.ndarray, 
         K, b = theta_to_k(th)
         J[:, i] = (attitude_errors_deg(h, K, b, U).ravel() - e0) / sd[i]
     m = e0.size // 3
-    return float(math.sqrt(max(0.0, np.trace(J @ cov @ J.T)) / m))
+    L = np.linalg.cholesky(0.5 * (cov + cov.T))
+    JL = J @ L
+    w = np.clip(np.linalg.eigvalsh(JL.T @ JL / m), 0.0, None)
+    return float(math.sqrt(w.sum())), w
+
+
+def expected_added_deg(h: sim.HeldOut, theta_true: np.ndarray, cov: np.ndarray, U: np.ndarray) -> float:
+    """The RMS attitude error over the held-out stretch that a parameter error distributed as the
+    fit's own covariance adds, in expectation, to the true parameters' (:func:`added_model`;
+    ``sqrt(tr(J P J^T) / m)``). What any estimate with that covariance costs: with it, the
+    expected fitted/true ratio is ``sqrt(1 + added^2 / true^2)``."""
+    return added_model(h, theta_true, cov, U)[0]
+
+
+def added_tail_p(weights: np.ndarray, added_deg: float, draws: int = 200_000) -> float:
+    """The chance that a parameter error distributed as the fit's covariance adds at least
+    ``added_deg`` (the tail of ``sum_i w_i z_i^2``, :func:`added_model`; seeded Monte Carlo, so
+    ``1/draws`` is its floor): how surprising one dump's measured added error is for honest sigmas,
+    whatever the number of directions that share it (one dominant direction: 2.5x the expected
+    added has a 1.2 % chance; three equal ones: 0.03 %)."""
+    w = np.asarray(weights, float)
+    z = np.random.default_rng(0).standard_normal((draws, w.size))
+    q = (z * z) @ w
+    return max(float(np.mean(q >= added_deg ** 2)), 1.0 / draws)
 
 
 def decompose(h: sim.HeldOut, theta_fit: np.ndarray, theta_true: np.ndarray, U: np.ndarray,
@@ -255,8 +289,9 @@ def run_one(variant: str, seed: int, workdir: Path, prior: str = PRIOR, continue
     b_static = np.asarray(st["gyro_bias_mean_dps"]) if st and "gyro_bias_mean_dps" in st else None
     th_true = e.calibration_truth(float(np.mean(h.temp_c)))
     parts = decompose(h, r.theta, th_true, U, b_static)
-    parts["added"] = expected_added_deg(h, th_true, r.covariance, U)
+    parts["added"], w = added_model(h, th_true, r.covariance, U)
     parts["added_meas"] = added_error_rms_deg(h, r.theta, th_true, U)
+    parts["added_p"] = added_tail_p(w, parts["added_meas"])
     cont_fit = cont_true = float("nan")
     if continued:
         hc = sim.held_out_motion(ses, seed, continued=True)
@@ -291,6 +326,12 @@ def added_by_fit_deg(r: Row) -> float:
     return math.sqrt(max(0.0, r.held_fit_deg ** 2 - r.held_true_deg ** 2))
 
 
+def added_p(r: Row) -> float:
+    """The chance of a dump's measured added error under its own covariance (:func:`added_tail_p`);
+    1 for a row without it (an older pickle)."""
+    return float(r.parts.get("added_p", 1.0)) if r.parts else 1.0
+
+
 def added_error_rms_deg(h: sim.HeldOut, theta_fit: np.ndarray, theta_true: np.ndarray, U: np.ndarray) -> float:
     """RMS over the held-out stretch of the rotation (deg) between the attitude integrated with the
     fitted parameters and the one integrated with the true ones (both in the accelerometer frame,
@@ -314,14 +355,16 @@ def verdicts(rows: list[Row]) -> dict:
         bad = []
         if len(ok) < len(mine):
             bad.append(f"{len(mine) - len(ok)} without a profile")
-        over = [r.seed for r in ok if r.parts and added_by_fit_deg(r) > ADDED_FACTOR * r.parts["added"]]
+        over = [r.seed for r in ok if r.parts and added_p(r) < ADDED_P]
         if over:
-            bad.append(f"fit adds more than {ADDED_FACTOR:g}x its covariance's prediction (seeds {over})")
+            bad.append(f"fit adds more than its covariance allows (p < {ADDED_P:g}; seeds {over})")
+        a = agg.get(v)
+        if a is not None and not a["adds_over_predicted"] <= HONEST_LIMIT:
+            bad.append(f"the fits add {a['adds_over_predicted']:.2f}x what their covariances predict (> {HONEST_LIMIT:g})")
         if v in COVARIANCE_JUDGED:
-            crit = f"added <= {ADDED_FACTOR:g}x covariance's"
+            crit = f"adds/pred <= {HONEST_LIMIT:g}, each p >= {ADDED_P:g}"
         else:
             crit = f"aggregate <= {AGGREGATE_LIMIT:g}, each <= {PER_DUMP_LIMIT:g}"
-            a = agg.get(v)
             if a is not None and not a["ratio"] <= AGGREGATE_LIMIT:
                 bad.append(f"aggregate fit/true {a['ratio']:.2f} > {AGGREGATE_LIMIT:g}")
             each = [r.seed for r in ok if not r.ratio <= PER_DUMP_LIMIT]
@@ -396,12 +439,12 @@ def aggregate_table(rows: list[Row]) -> str:
     agg = aggregate(rows)
     ver = verdicts(rows)
     out = [f"{'variant':<15}{'base':>11}{'dumps':>6}{'tracks':>8}{'RMS fit °':>11}{'RMS true °':>12}{'fit/true':>10}"
-           f"{'median':>8}{'expect':>8}{'adds/pred':>10}  {'criterion':<32}{'holds':<6}"
+           f"{'median':>8}{'expect':>8}{'adds/pred':>10}  {'criterion':<36}{'holds':<6}"
            f" continued: {'RMS fit °':>10}{'RMS true °':>12}{'fit/true':>10}{'median':>8}"]
     for v, a in agg.items():
         tr = "-".join(str(x) for x in (a["tracks"][0], a["tracks"][-1])) if len(a["tracks"]) > 1 else str(a["tracks"][0])
         out.append(f"{v:<15}{base_of(v):>11}{a['n']:>6}{tr:>8}{a['fit_rms_deg']:>11.3f}{a['true_rms_deg']:>12.3f}"
-                   f"{a['ratio']:>10.2f}{a['median']:>8.2f}{a['expected']:>8.2f}{a['adds_over_predicted']:>10.2f}  {ver[v]['criterion']:<32}"
+                   f"{a['ratio']:>10.2f}{a['median']:>8.2f}{a['expected']:>8.2f}{a['adds_over_predicted']:>10.2f}  {ver[v]['criterion']:<36}"
                    f"{'yes' if ver[v]['ok'] else 'NO':<6} {'':>11}{a['cont_fit_rms_deg']:>10.3f}"
                    f"{a['cont_true_rms_deg']:>12.3f}{a['cont_ratio']:>10.2f}{a['cont_median']:>8.2f}")
     for v in ver:
@@ -414,17 +457,19 @@ def aggregate_table(rows: list[Row]) -> str:
             f"{', '.join(few)}: fewer tracks than the default procedure's {sim.procedure_tracks()}; these shapes cannot "
             f"reach {AGGREGATE_LIMIT:g}x: their fits' own covariances predict an aggregate fit/true of "
             + ", ".join(f"{agg[v]['expected']:.2f} ({v})" for v in few)
-            + f" (the 'expect' column), and each is judged against that prediction (fit adds at most "
-              f"{ADDED_FACTOR:g}x the covariance's 'added').")
+            + f" (the 'expect' column), and each is judged against that prediction (what the fits add at most "
+              f"{HONEST_LIMIT:g}x the covariances' 'added', RMS over the dumps, and no dump's added error less likely "
+              f"than p = {ADDED_P:g} under its own covariance).")
     return "\n".join(out)
 
 
 def parts_table(rows: list[Row]) -> str:
     """The held-out error's decomposition per dump (deg, RMS over the minute): the true
     parameters with one group from the fit (each / true), and the references; ``added`` what the
-    fit's covariance predicts it adds, ``adds`` what it measured adds (:func:`added_by_fit_deg`)."""
+    fit's covariance predicts it adds, ``adds`` what it measured adds (:func:`added_by_fit_deg`),
+    ``p`` the chance of that under the fit's own covariance (:func:`added_tail_p`)."""
     out = [f"{'variant':<15}{'seed':>5}{'floor °':>9}{'static °':>10}{'true °':>8}{'bias °':>8}{'scale °':>9}"
-           f"{'cross °':>9}{'fit °':>8}{'added °':>9}{'adds °':>8}   bias/true scale/true cross/true fit/true expect"]
+           f"{'cross °':>9}{'fit °':>8}{'added °':>9}{'adds °':>8}{'p':>8}   bias/true scale/true cross/true fit/true expect"]
     for r in rows:
         if not r.profile or not r.parts:
             continue
@@ -432,7 +477,7 @@ def parts_table(rows: list[Row]) -> str:
         t = r.held_true_deg
         out.append(f"{r.variant:<15}{r.seed:>5}{p.get('floor', math.nan):>9.3f}{p.get('static', math.nan):>10.3f}"
                    f"{t:>8.3f}{p['bias']:>8.3f}{p['scale']:>9.3f}{p['cross']:>9.3f}{r.held_fit_deg:>8.3f}"
-                   f"{p.get('added', math.nan):>9.3f}{p.get('added_meas', math.nan):>8.3f}"
+                   f"{p.get('added', math.nan):>9.3f}{p.get('added_meas', math.nan):>8.3f}{p.get('added_p', math.nan):>8.4f}"
                    f"   {p['bias'] / t:>9.2f}{p['scale'] / t:>11.2f}{p['cross'] / t:>11.2f}{r.ratio:>9.2f}"
                    f"{r.expected_ratio:>7.2f}")
     return "\n".join(out)
