@@ -47,7 +47,10 @@ predicts 1.20, and over seeds 0-44 (``--variants short-rests --seeds 45 --decomp
 as the held-out minute sees them: what the fit measured adds (``adds``, :func:`added_by_fit_deg`)
 over what its covariance predicts is 1.04 over the 45 (0.99, 1.01, 1.11 per block); fit/true
 exceeds the prediction through the cross term of the held-out minute's own error with the fit's
-(correlation 0.12 pooled over the 45; per dump 0.09, standard error 0.06: 1.5 of them from 0). The bias's error against the
+(correlation 0.12 pooled over the 45; per dump 0.09, standard error 0.06: 1.5 of them from 0).
+That term is the held-out minutes' bias-wander draws on these seeds, not the fit: the same 45
+sessions with the simulator's wander off give a correlation of 0.03, fit/true 1.21 (predicted
+1.25); with its g-sensitivity off instead, 0.17 and 1.32 (predicted 1.23). The bias's error against the
 session's true bias, once 1.27x its sigma on seeds 5-14, is 0.88-1.06x on seeds 15-44 (per axis),
 the static capture's and the rests' gyro means 1.04 and 1.02x theirs: seeds 5-14 were a poor
 draw. The accelerometer calibration's covariance in the references (the 3d fit's track
