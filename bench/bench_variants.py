@@ -424,13 +424,19 @@ def aggregate(rows: list[Row]) -> dict:
             continue
         f = math.sqrt(float(np.mean([r.held_fit_deg ** 2 for r in ok])))
         t = math.sqrt(float(np.mean([r.held_true_deg ** 2 for r in ok])))
+        # how far the aggregate moves with the draw of seeds: a seeded bootstrap over the dumps
+        f2, t2 = np.array([r.held_fit_deg ** 2 for r in ok]), np.array([r.held_true_deg ** 2 for r in ok])
+        pick = np.random.default_rng(0).integers(0, len(ok), (2000, len(ok)))
+        boot = np.sqrt(f2[pick].mean(axis=1) / np.maximum(t2[pick].mean(axis=1), 1e-300))
+        lo, hi = (float(x) for x in np.percentile(boot, [5, 95]))
         add = [r.parts["added"] ** 2 for r in ok if r.parts and "added" in r.parts]
         exp = math.sqrt(1.0 + float(np.mean(add)) / t ** 2) if add else float("nan")
         cf = math.sqrt(float(np.mean([r.cont_fit_deg ** 2 for r in ok])))
         ct = math.sqrt(float(np.mean([r.cont_true_deg ** 2 for r in ok])))
         meas = [added_by_fit_deg(r) ** 2 for r in ok if r.parts and "added" in r.parts]
         honest = math.sqrt(float(np.mean(meas)) / float(np.mean(add))) if add and np.mean(add) > 0 else float("nan")
-        out[v] = {"n": len(ok), "fit_rms_deg": f, "true_rms_deg": t, "ratio": f / t, "adds_over_predicted": honest,
+        out[v] = {"n": len(ok), "fit_rms_deg": f, "true_rms_deg": t, "ratio": f / t, "ratio_90": (lo, hi),
+                  "adds_over_predicted": honest,
                   "median": float(np.median([r.ratio for r in ok])), "expected": exp,
                   "tracks": sorted({r.tracks_used for r in ok}),
                   "cont_fit_rms_deg": cf, "cont_true_rms_deg": ct, "cont_ratio": cf / ct if ct > 0 else float("nan"),
@@ -442,12 +448,12 @@ def aggregate_table(rows: list[Row]) -> str:
     agg = aggregate(rows)
     ver = verdicts(rows)
     out = [f"{'variant':<15}{'base':>11}{'dumps':>6}{'tracks':>8}{'RMS fit °':>11}{'RMS true °':>12}{'fit/true':>10}"
-           f"{'median':>8}{'expect':>8}{'adds/pred':>10}  {'criterion':<36}{'holds':<6}"
+           f"{'90 % (seeds)':>13}{'median':>8}{'expect':>8}{'adds/pred':>10}  {'criterion':<36}{'holds':<6}"
            f" continued: {'RMS fit °':>10}{'RMS true °':>12}{'fit/true':>10}{'median':>8}"]
     for v, a in agg.items():
         tr = "-".join(str(x) for x in (a["tracks"][0], a["tracks"][-1])) if len(a["tracks"]) > 1 else str(a["tracks"][0])
         out.append(f"{v:<15}{base_of(v):>11}{a['n']:>6}{tr:>8}{a['fit_rms_deg']:>11.3f}{a['true_rms_deg']:>12.3f}"
-                   f"{a['ratio']:>10.2f}{a['median']:>8.2f}{a['expected']:>8.2f}{a['adds_over_predicted']:>10.2f}  {ver[v]['criterion']:<36}"
+                   f"{a['ratio']:>10.2f}{a['ratio_90'][0]:>7.2f}-{a['ratio_90'][1]:<5.2f}{a['median']:>8.2f}{a['expected']:>8.2f}{a['adds_over_predicted']:>10.2f}  {ver[v]['criterion']:<36}"
                    f"{'yes' if ver[v]['ok'] else 'NO':<6} {'':>11}{a['cont_fit_rms_deg']:>10.3f}"
                    f"{a['cont_true_rms_deg']:>12.3f}{a['cont_ratio']:>10.2f}{a['cont_median']:>8.2f}")
     for v in ver:
