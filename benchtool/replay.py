@@ -68,14 +68,8 @@ def prior_for(batch, prior: str = "auto") -> dict:
     recording (no sensor model: :func:`check_prior` refuses the two named ones there), else the
     alignment prior."""
     sensor = getattr(batch, "sensor", None)
-    if check_prior(prior, sensor is not None) == "auto":
-        prior = "wide" if sensor is None else "alignment"
-    if prior in ("alignment", "datasheet"):
-        scale, cross = threed.sensor_priors(sensor)[prior]
-        return {"prior_scale_sigma": scale, "prior_cross_sigma": cross}
-    if prior == "wide":
-        return {"prior_scale_sigma": threed.PRIOR_WIDE_SCALE_SIGMA, "prior_cross_sigma": threed.PRIOR_WIDE_CROSS_SIGMA}
-    return {"prior_scale_sigma": None, "prior_cross_sigma": None}
+    scale, cross = threed.named_prior(check_prior(prior, sensor is not None), sensor)
+    return {"prior_scale_sigma": scale, "prior_cross_sigma": cross}
 
 
 def _nonnegative_option(v: float | None, flag: str, what: str) -> float | None:

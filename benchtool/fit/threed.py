@@ -390,12 +390,26 @@ def sensor_priors(sensor=None) -> dict:
             "datasheet": (s.prior_scale_sigma, s.prior_cross_sigma_axis_to_axis)}
 
 
-def default_priors(data, prior_scale_sigma="auto", prior_cross_sigma="auto") -> tuple:
-    """(scale sigma, cross sigma) with each "auto" resolved for ``data``: its sensor model's
-    alignment prior (:func:`sensor_priors`), or the wide one when the data have no sensor model
-    (an imported recording's other IMU: no datasheet figures here); numbers and None as given."""
-    sensor = getattr(data, "sensor", None)
-    auto = (PRIOR_WIDE_SCALE_SIGMA, PRIOR_WIDE_CROSS_SIGMA) if sensor is None else sensor_priors(sensor)["alignment"]
+def named_prior(name: str, sensor=None) -> tuple:
+    """(scale sigma, cross sigma) of the prior replay's ``--prior`` names for a sensor model:
+    "auto" the model's alignment prior, the wide one for data with no sensor model (an imported
+    recording's other IMU: no datasheet figures here); "alignment" and "datasheet" the model's
+    figures (:func:`sensor_priors`); "wide"; "none" (None, None)."""
+    if name == "auto":
+        name = "wide" if sensor is None else "alignment"
+    if name in ("alignment", "datasheet"):
+        return sensor_priors(sensor)[name]
+    if name == "wide":
+        return PRIOR_WIDE_SCALE_SIGMA, PRIOR_WIDE_CROSS_SIGMA
+    if name == "none":
+        return None, None
+    raise ValueError(f"unknown prior {name!r}")
+
+
+def default_priors(sensor, prior_scale_sigma="auto", prior_cross_sigma="auto") -> tuple:
+    """(scale sigma, cross sigma) with each "auto" resolved for the data's ``sensor`` model
+    (:func:`named_prior` "auto"); numbers and None as given."""
+    auto = named_prior("auto", sensor)
     out = []
     for v, a, what in ((prior_scale_sigma, auto[0], "prior_scale_sigma"), (prior_cross_sigma, auto[1], "prior_cross_sigma")):
         if isinstance(v, str):
@@ -676,7 +690,8 @@ def fit(data: FitData, *, min_tracks: int = 3, max_iter: int = 20, wander_dps: f
     inst = data.bias_instability_dps if bias_instability_dps is None else float(bias_instability_dps)
     wander = 0.5 * data.bias_instability_dps if wander_dps is None else float(wander_dps)
     _require_equations(data, min_tracks)
-    prior_scale_sigma, prior_cross_sigma = default_priors(data, prior_scale_sigma, prior_cross_sigma)
+    sensor = getattr(data, "sensor", None)  # whose datasheet the named priors are (None: an imported IMU)
+    prior_scale_sigma, prior_cross_sigma = default_priors(sensor, prior_scale_sigma, prior_cross_sigma)
     notes = []
     exc = None
     if g_sensitivity:
@@ -687,7 +702,6 @@ def fit(data: FitData, *, min_tracks: int = 3, max_iter: int = 20, wander_dps: f
     if isinstance(prior_g_sigma, str):
         if prior_g_sigma != "auto":
             raise ValueError(f"prior_g_sigma must be a number, None or 'auto', not {prior_g_sigma!r}")
-        sensor = getattr(data, "sensor", None)
         prior_g_sigma, g_source = prior_g_sigma_for(sensor)
         if use_g and sensor is None:  # the wide one: no datasheet to name
             notes.append(f"g-sensitivity prior ±{prior_g_sigma:g} °/s/g 1σ ({g_source})")
@@ -702,7 +716,6 @@ def fit(data: FitData, *, min_tracks: int = 3, max_iter: int = 20, wander_dps: f
         notes.append(f"Gauss-Newton stopped after {it} iterations without full convergence")
     H, cov, chi2, dof, red, scaled = _covariance(prob, theta, J, scale_covariance, notes)
     names = FULL_PARAM_NAMES[:npar]
-    sensor = getattr(data, "sensor", None)  # whose datasheet the named priors are
     notes.append(prior_note(prior_scale_sigma, prior_cross_sigma, sensor))
     prior_fraction = _prior_share(prob, cov, names, prior_scale_sigma, prior_cross_sigma, notes, sensor)
     sig_marg, sig_data = _sigmas_of_data(prob, H, cov, red, scaled, inst)
