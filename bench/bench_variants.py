@@ -9,7 +9,7 @@ integrated on SO(3) with the fitted parameters and with the true ones: the RMS a
 the minute (sampled every 0.5 s), the fitted one in the accelerometer frame, the true one in the
 body frame. The ratio fitted / true is the table's last column (the baseline: the true parameters
 in the same run on the same samples); ``expect`` the ratio the fit's own covariance predicts
-(:func:`expected_added_deg`), and a per-variant table aggregates over the seeds (RMS of the fitted
+(:func:`added_model`), and a per-variant table aggregates over the seeds (RMS of the fitted
 and of the true errors, their ratio: a per-dump ratio is one of two random errors).
 
 The variants are shapes overlaid on the bench's own procedures (``base``): the default
@@ -161,7 +161,8 @@ class Row:
 
     @property
     def expected_ratio(self) -> float:
-        """fitted/true expected from the fit's own covariance (:func:`expected_added_deg`)."""
+        """fitted/true expected from the fit's own covariance (:func:`added_model`): what any estimate
+        with that covariance costs, ``sqrt(1 + added^2 / true^2)``."""
         if not self.parts or "added" not in self.parts or not self.held_true_deg > 0:
             return float("nan")
         return math.sqrt(1.0 + (self.parts["added"] / self.held_true_deg) ** 2)
@@ -224,14 +225,6 @@ def added_model(h: sim.HeldOut, theta_true: np.ndarray, cov: np.ndarray, U: np.n
     JL = J @ L
     w = np.clip(np.linalg.eigvalsh(JL.T @ JL / m), 0.0, None)
     return float(math.sqrt(w.sum())), w
-
-
-def expected_added_deg(h: sim.HeldOut, theta_true: np.ndarray, cov: np.ndarray, U: np.ndarray) -> float:
-    """The RMS attitude error over the held-out stretch that a parameter error distributed as the
-    fit's own covariance adds, in expectation, to the true parameters' (:func:`added_model`;
-    ``sqrt(tr(J P J^T) / m)``). What any estimate with that covariance costs: with it, the
-    expected fitted/true ratio is ``sqrt(1 + added^2 / true^2)``."""
-    return added_model(h, theta_true, cov, U)[0]
 
 
 def added_tail_p(weights: np.ndarray, added_deg: float, draws: int = 200_000) -> float:
